@@ -1,0 +1,26 @@
+"""Input validation shared by the ops: clear ``ValueError``s instead of errors deep inside torch."""
+
+from __future__ import annotations
+
+import torch
+
+
+def check_points(xyz: torch.Tensor, name: str = "xyz", dims: int = 3) -> None:
+    """Raise ``ValueError`` unless ``xyz`` is a floating ``[B, N, dims]`` tensor of finite values."""
+    if not isinstance(xyz, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(xyz).__name__}")
+    if xyz.dim() != 3 or xyz.shape[-1] != dims:
+        raise ValueError(f"{name} must have shape [B, N, {dims}], got {list(xyz.shape)}")
+    if not xyz.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor, got {xyz.dtype}")
+    if not torch.isfinite(xyz).all():
+        bad = int((~torch.isfinite(xyz)).any(-1).sum())
+        raise ValueError(f"{name} holds {bad} point(s) with NaN or infinite coordinates")
+
+
+def check_count(requested: int, available: int, what: str) -> None:
+    """Raise ``ValueError`` when ``requested`` items are asked of ``available`` (or fewer than 1)."""
+    if requested < 1:
+        raise ValueError(f"{what} must be at least 1, got {requested}")
+    if requested > available:
+        raise ValueError(f"{what}: requested {requested} but the cloud has only {available} points")
