@@ -1,0 +1,75 @@
+"""Checkpoints: written atomically, self-describing, loaded with clear errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .. import __version__
+from ..models import create_model
+
+FORMAT = "pointenet-checkpoint-v1"
+
+
+def git_revision() -> str | None:
+    """The git commit of the package source, when it is a git checkout."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                             text=True, timeout=5)
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
+    """Write ``state`` (plus format, package version and git revision) to ``path`` atomically:
+    a temporary file in the same folder, flushed, then renamed over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": FORMAT, "version": __version__, "git": git_revision(), **state}
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(payload, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint`; ``ValueError`` naming the file when it
+    is missing, truncated or not a pointenet checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for corrupt files
+        raise ValueError(f"checkpoint {path} cannot be read (truncated or not a torch file): {err}") from err
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a pointenet checkpoint (format {FORMAT})")
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> torch.nn.Module:
+    """Rebuild the model from the checkpoint's own config and load its weights (eval mode)."""
+    spec = dict(ckpt["model_config"])
+    model = create_model(spec.pop("name"), **spec)
+    missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    if missing or unexpected:
+        raise ValueError(f"{path}: weights do not fit the model it describes (missing {len(missing)}, "
+                         f"unexpected {len(unexpected)} tensors); written by pointenet {ckpt.get('version')}")
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as err:
+        raise ValueError(f"{path}: weight shapes do not fit the model (pointenet {ckpt.get('version')}): "
+                         f"{str(err).splitlines()[0]}") from err
+    return model.eval()
