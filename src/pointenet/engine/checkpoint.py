@@ -62,14 +62,12 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 def model_from_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> torch.nn.Module:
     """Rebuild the model from the checkpoint's own config and load its weights (eval mode)."""
     spec = dict(ckpt["model_config"])
-    model = create_model(spec.pop("name"), **spec)
-    missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
-    if missing or unexpected:
-        raise ValueError(f"{path}: weights do not fit the model it describes (missing {len(missing)}, "
-                         f"unexpected {len(unexpected)} tensors); written by pointenet {ckpt.get('version')}")
     try:
+        model = create_model(spec.pop("name"), **spec)
         model.load_state_dict(ckpt["model"])
-    except RuntimeError as err:
-        raise ValueError(f"{path}: weight shapes do not fit the model (pointenet {ckpt.get('version')}): "
-                         f"{str(err).splitlines()[0]}") from err
+    except (RuntimeError, KeyError) as err:
+        first = str(err).strip().splitlines()
+        detail = first[1].strip() if len(first) > 1 else (first[0] if first else "")
+        raise ValueError(f"{path}: the weights do not fit the model it describes (written by pointenet "
+                         f"{ckpt.get('version')}, this is {__version__}): {detail}") from err
     return model.eval()

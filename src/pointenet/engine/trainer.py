@@ -97,7 +97,9 @@ class Trainer:
         torch.set_rng_state(ckpt["rng"]["torch"])
         self.generator.set_state(ckpt["rng"]["generator"])
 
-    def fit(self) -> dict[str, Any]:
+    def fit(self, stop_after: int | None = None) -> dict[str, Any]:
+        """Train to ``train.epochs`` (or stop early after epoch ``stop_after``, leaving a resumable
+        ``last.pt``), then evaluate ``best.pt``."""
         t = self.cfg["train"]
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.yaml").write_text(yaml.safe_dump(self.cfg, sort_keys=False))
@@ -112,6 +114,8 @@ class Trainer:
             with log.open("a", newline="") as fh:
                 csv.writer(fh).writerow([row[k] for k in LOG_FIELDS])
             save_checkpoint(self.out / "last.pt", self.state())
+            if stop_after is not None and self.epoch >= stop_after:
+                return {}
         return self.finish()
 
     def _epoch(self, train_loader, val_loader) -> dict[str, Any]:
@@ -129,7 +133,7 @@ class Trainer:
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             self.opt.step()
-            total, correct, seen = total + float(loss) * n, correct + ok, seen + n
+            total, correct, seen = total + float(loss.detach()) * n, correct + ok, seen + n
             bar.set_postfix(loss=f"{total / seen:.3f}", acc=f"{correct / seen:.3f}")
         self.sched.step()
         self.epoch += 1

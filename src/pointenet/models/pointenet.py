@@ -42,9 +42,13 @@ class PointeNetCls(nn.Module):
             d = h
         self.head = nn.Sequential(*layers, nn.Linear(d, num_classes))
 
+    def min_points(self) -> int:
+        """Fewest points per cloud the network can group."""
+        return self.encoder.min_points()
+
     def features(self, points: torch.Tensor) -> torch.Tensor:
         """Global shape descriptor ``[B, dims[-1]]`` (before the head)."""
-        check_input(points, self.encoder.min_points())
+        check_input(points, self.min_points())
         levels = self.encoder(points[..., :3], input_features(points, self.input_features))
         return max_mean_pool(levels[-1][1], dim=1)
 

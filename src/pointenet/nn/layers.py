@@ -24,7 +24,7 @@ class LinearBN(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape[:-1]
         y = self.bn(self.linear(x.reshape(-1, x.shape[-1]))).reshape(*shape, -1)
-        return torch.relu(y) if self.act else y
+        return y.relu_() if self.act else y
 
 
 class ResidualBlock(nn.Module):
@@ -42,4 +42,4 @@ class ResidualBlock(nn.Module):
         self.outer = LinearBN(hidden, dim, bias=bias, act=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.relu(self.outer(self.inner(x)) + x)
+        return (self.outer(self.inner(x)) + x).relu_()

@@ -44,23 +44,30 @@ def normalise_offsets(rel: torch.Tensor, mode: str = "std", eps: float = 1e-5) -
 class SpatialEncoding(nn.Module):
     """Spatial-neighbour encoding, eq. 4: ``f^s = (L([f_j, f_c]) + PosE(dp)) * PosE(dp)``.
 
-    ``L`` is linear + BN + ReLU on the concatenation of neighbour and centre features. With
+    ``L`` is linear + BN + ReLU on the concatenation of neighbour and centre features. The linear
+    is applied as two halves before gathering, ``W [f_j, f_c] = W_n f_j + W_c f_c``: the same
+    result as concatenating ``K`` copies, with ``1/K`` of the multiply-adds and no copies. With
     ``use_pose=False`` (spatial branch switched off) the PosE weighting is skipped.
 
-    Shapes: nbr ``[B, G, K, C]``, centre ``[B, G, C]``, offsets ``[B, G, K, 3]`` -> ``[B, G, K, D]``.
+    Shapes: feat ``[B, N, C]``, ctr_idx ``[B, G]``, nbr_idx ``[B, G, K]``, offsets
+    ``[B, G, K, 3]`` -> ``[B, G, K, D]``.
     """
 
     def __init__(self, in_dim: int, out_dim: int, alpha: float, beta: float, use_pose: bool = True):
         super().__init__()
         self.linear = LinearBN(2 * in_dim, out_dim)
-        self.out_dim, self.alpha, self.beta, self.use_pose = out_dim, alpha, beta, use_pose
+        self.in_dim, self.out_dim, self.alpha, self.beta, self.use_pose = in_dim, out_dim, alpha, beta, use_pose
 
-    def forward(self, nbr: torch.Tensor, centre: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-        f = self.linear(torch.cat([nbr, centre.unsqueeze(-2).expand_as(nbr)], -1))
+    def forward(self, feat: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
+                offsets: torch.Tensor) -> torch.Tensor:
+        w_nbr, w_ctr = self.linear.linear.weight.split(self.in_dim, dim=1)
+        nbr = gather(feat @ w_nbr.T, nbr_idx)
+        f = nbr + (gather(feat, ctr_idx) @ w_ctr.T).unsqueeze(-2)
+        f = self.linear.bn(f.reshape(-1, self.out_dim)).reshape(f.shape).relu_()
         if not self.use_pose:
             return f
         w = pose(offsets, self.out_dim, self.alpha, self.beta)
-        return (f + w) * w
+        return (f + w).mul_(w)
 
 
 class SurfaceEmbedding(nn.Module):
@@ -142,7 +149,7 @@ class MLGA(nn.Module):
         (nearest first). Returns ``[B, G, out_dim]``."""
         ctr_xyz, nbr_xyz = gather(xyz, ctr_idx), gather(xyz, nbr_idx)
         offsets = normalise_offsets(nbr_xyz - ctr_xyz.unsqueeze(-2), self.cfg.offset_norm)
-        f = self.spatial(gather(feat, nbr_idx), gather(feat, ctr_idx), offsets)
+        f = self.spatial(feat, ctr_idx, nbr_idx, offsets)
         f = max_mean_pool(self.blocks(f))
         if not self.surface:
             return f

@@ -1,0 +1,52 @@
+"""``pointenet info PRESET [--json]``: parameters, FLOPs, input and output shapes."""
+
+from __future__ import annotations
+
+import json
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("info", help="parameters, FLOPs and shapes of a preset")
+    p.add_argument("preset", help="a shipped preset, e.g. modelnet40, scanobjectnn, shapenetpart, synthetic")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=run)
+
+
+def model_info(preset: str) -> dict:
+    """Parameter counts, forward FLOPs per shape and I/O shapes of a preset's model."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from ..models import create_model, load_preset
+
+    torch.manual_seed(0)
+    spec = load_preset(preset)["model"]
+    model = create_model(preset=preset)
+    n = int(spec.get("num_points", 1024))
+    channels = 6 if "normal" in spec.get("input_features", ["xyz"]) else 3
+    seg = spec["name"] == "pointenet-partseg"
+
+    def inputs(batch):
+        pts = torch.rand(batch, n, channels)
+        return (pts, torch.zeros(batch, dtype=torch.long)) if seg else (pts,)
+
+    model.train()
+    model(*inputs(2)).sum().backward()
+    active = sum(p.numel() for p in model.parameters() if p.grad is not None)
+    model.eval()
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        out = model(*inputs(1))
+    return {"preset": preset, "model": spec["name"],
+            "params": sum(p.numel() for p in model.parameters() if p.requires_grad),
+            "params_active": active, "flops": int(counter.get_total_flops()),
+            "input_shape": [1, n, channels], "output_shape": list(out.shape)}
+
+
+def run(args) -> int:
+    info = model_info(args.preset)
+    if args.json:
+        print(json.dumps(info))
+    else:
+        for k, v in info.items():
+            print(f"{k:>14}: {v:,}" if isinstance(v, int) else f"{k:>14}: {v}")
+    return 0

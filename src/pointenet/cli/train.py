@@ -1,0 +1,44 @@
+"""``pointenet train [--config FILE | --preset NAME] [--data SPEC] [key=value ...] --out DIR``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..engine.config import DEFAULT_PRESET, load_config
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("train", help="train a model (default: the embedded synthetic job)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--config", help="experiment YAML file")
+    src.add_argument("--preset", help=f"shipped preset (default: {DEFAULT_PRESET})")
+    p.add_argument("--data", help="data set spec: synthetic, folder:/path")
+    p.add_argument("--out", help="output folder (default: runs/<preset>)")
+    p.add_argument("--resume", nargs="?", const="", metavar="CKPT",
+                   help="resume from CKPT (default: OUT/last.pt)")
+    p.add_argument("--json", action="store_true", help="print the final metrics as one JSON line")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. train.epochs=5")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from ..engine.trainer import Trainer
+
+    cfg = load_config(args.preset, args.config, args.overrides)
+    if args.data:
+        cfg.setdefault("data", {})["spec"] = args.data
+    out = Path(args.out or Path("runs") / (args.preset or (Path(args.config).stem if args.config else DEFAULT_PRESET)))
+    trainer = Trainer(cfg, out, progress=not args.no_progress)
+    if args.resume is not None:
+        trainer.resume(args.resume or out / "last.pt")
+    metrics = trainer.fit()
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        line = f"done: best val OA {metrics['val_oa']:.4f} (epoch {metrics['best_epoch']})"
+        if "test_oa" in metrics:
+            line += f", test OA {metrics['test_oa']:.4f}, test mAcc {metrics['test_macc']:.4f}"
+        print(line + f"; outputs in {out}")
+    return 0

@@ -1,0 +1,90 @@
+"""The command line: info, train/eval/predict on tiny runs, real PCD files, and bad input."""
+
+import json
+
+import numpy as np
+import pytest
+
+from pointenet.cli.main import main
+from pointenet.data.io import write_pcd
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize("preset,params", [("modelnet40", 1162456), ("scanobjectnn", 4702931),
+                                           ("shapenetpart", 8685232)])
+def test_info_json_reports_release_parameter_counts(capsys, preset, params):
+    code, out, _ = run(capsys, "info", preset, "--json")
+    info = json.loads(out)
+    assert code == 0 and info["params"] == params
+    assert info["flops"] > 0 and info["params_active"] <= params
+
+
+def test_eval_and_predict_round_trip(capsys, tiny_run, tmp_path):
+    code, out, _ = run(capsys, "eval", "--checkpoint", str(tiny_run / "best.pt"), "--json")
+    res = json.loads(out)
+    metrics = json.loads((tiny_run / "metrics.json").read_text())
+    assert code == 0 and res["oa"] == pytest.approx(metrics["test_oa"])
+    from pointenet.data.synthetic import make_sample
+
+    pts, label = make_sample(3, "test", 128)
+    np.save(tmp_path / "a.npy", pts)
+    write_pcd(tmp_path / "b.pcd", pts)
+    code, out, _ = run(capsys, "predict", "--checkpoint", str(tiny_run / "best.pt"),
+                       str(tmp_path / "a.npy"), str(tmp_path / "b.pcd"), "--json")
+    lines = [json.loads(x) for x in out.splitlines()]
+    assert code == 0 and len(lines) == 2
+    assert lines[0]["label"] == lines[1]["label"]  # same cloud, two formats
+
+
+def test_predict_real_modelnet10_pcd(capsys, tiny_run, modelnet10):
+    f = sorted((modelnet10 / "chair" / "train").glob("*.pcd"))[0]
+    code, out, _ = run(capsys, "predict", "--checkpoint", str(tiny_run / "best.pt"), str(f))
+    assert code == 0 and out.startswith(str(f))
+    assert 0.0 <= float(out.split("\t")[2]) <= 1.0
+
+
+def test_bad_files_give_exit_2_naming_the_file(capsys, tiny_run, tmp_path):
+    (tmp_path / "empty.pcd").write_bytes(b"")
+    good = tmp_path / "ok.pcd"
+    write_pcd(good, np.random.default_rng(0).random((200, 3)))
+    (tmp_path / "trunc.pcd").write_bytes(good.read_bytes()[:-100])
+    nan = np.random.default_rng(0).random((200, 3)).astype(np.float32)
+    nan[5, 1] = np.nan
+    np.save(tmp_path / "nan.npy", nan)
+    (tmp_path / "few.txt").write_text("0 0 0\n1 1 1\n")
+    for name in ("empty.pcd", "trunc.pcd", "nan.npy", "missing.ply", "few.txt"):
+        code, out, err = run(capsys, "predict", "--checkpoint", str(tiny_run / "best.pt"), str(tmp_path / name))
+        assert code == 2 and name in err and "Traceback" not in err, (name, err)
+
+
+def test_cli_errors_exit_2(capsys, tmp_path):
+    code, _, err = run(capsys, "info", "nope")
+    assert code == 2 and "unknown preset" in err
+    code, _, err = run(capsys, "eval", "--checkpoint", str(tmp_path / "none.pt"))
+    assert code == 2 and "none.pt" in err
+    code, _, err = run(capsys, "train", "--out", str(tmp_path), "train.epochs")
+    assert code == 2 and "key=value" in err
+    code, _, err = run(capsys, "train", "--out", str(tmp_path), "--data", "folder:" + str(tmp_path / "nothing"))
+    assert code == 2 and "does not exist" in err
+
+
+def test_train_on_folder_tree(capsys, tmp_path):
+    from conftest import TINY
+    from pointenet.data.synthetic import make_sample
+
+    for i in range(40):
+        pts, label = make_sample(i, "train", 200)
+        d = tmp_path / "data" / f"class{label % 3}" / ("test" if i % 5 == 0 else "train")
+        d.mkdir(parents=True, exist_ok=True)
+        np.save(d / f"s{i}.npy", pts)
+    code, out, _ = run(capsys, "train", "--data", f"folder:{tmp_path / 'data'}", "--out", str(tmp_path / "run"),
+                       "--no-progress", "--json", *TINY, "train.batch_size=8")
+    metrics = json.loads(out.strip().splitlines()[-1])
+    assert code == 0 and "test_oa" in metrics
+    ckpt_classes = __import__("torch").load(tmp_path / "run" / "best.pt", weights_only=True)["classes"]
+    assert ckpt_classes == ["class0", "class1", "class2"]

@@ -1,0 +1,177 @@
+"""Each op against an independent oracle (naive loops, full sorts, analytic answers)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from pointenet.ops import (farthest_point_sample, gather, knn, local_covariance, normal_curvature, pose,
+                           three_nn_interpolate)
+from pointenet.ops.fps import _has_fpsample
+
+
+def naive_fps(pts: np.ndarray, n: int, start: int) -> list[int]:
+    picked = [start]
+    d = np.full(len(pts), np.inf)
+    for _ in range(n - 1):
+        d = np.minimum(d, ((pts - pts[picked[-1]]) ** 2).sum(1))
+        picked.append(int(np.argmax(d)))
+    return picked
+
+
+@pytest.mark.parametrize("start", [0, 7])
+def test_fps_matches_naive_numpy(start):
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.rand(3, 200, 3, generator=g, dtype=torch.float64)
+    idx = farthest_point_sample(xyz, 50, start_idx=start, backend="torch")
+    for b in range(3):
+        assert idx[b].tolist() == naive_fps(xyz[b].numpy(), 50, start)
+
+
+@pytest.mark.skipif(not _has_fpsample(), reason="fpsample not installed")
+def test_fps_fpsample_backend_same_contract():
+    xyz = torch.rand(4, 500, 3, generator=torch.Generator().manual_seed(1))
+    for start in (0, 11):
+        a = farthest_point_sample(xyz, 128, start, backend="torch")
+        b = farthest_point_sample(xyz, 128, start, backend="fpsample")
+        assert torch.equal(a, b)
+
+
+def test_fps_bad_input():
+    xyz = torch.rand(1, 10, 3)
+    with pytest.raises(ValueError, match="only 10 points"):
+        farthest_point_sample(xyz, 11)
+    with pytest.raises(ValueError, match="start_idx"):
+        farthest_point_sample(xyz, 3, start_idx=10)
+    bad = xyz.clone()
+    bad[0, 3, 1] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        farthest_point_sample(bad, 3)
+    with pytest.raises(ValueError, match="shape"):
+        farthest_point_sample(torch.rand(10, 3), 3)
+
+
+@pytest.mark.parametrize("max_block", [10 ** 9, 700])
+def test_knn_matches_full_sort(max_block):
+    g = torch.Generator().manual_seed(2)
+    q, r = torch.rand(2, 300, 3, generator=g), torch.rand(2, 500, 3, generator=g)
+    d2, idx = knn(q, r, 9, max_block=max_block)
+    full = ((q.unsqueeze(2) - r.unsqueeze(1)) ** 2).sum(-1)
+    ref_d, ref_i = full.sort(-1)
+    assert torch.equal(idx, ref_i[..., :9])
+    assert torch.allclose(d2, ref_d[..., :9], atol=1e-6)
+
+
+def test_knn_chunks_bound_the_block(monkeypatch):
+    import importlib
+
+    mod = importlib.import_module("pointenet.ops.knn")
+
+    seen = []
+    real = mod.square_distance
+    monkeypatch.setattr(mod, "square_distance", lambda a, b: seen.append(a.shape[0] * a.shape[1] * b.shape[1]) or real(a, b))
+    q = torch.rand(1, 1000, 3)
+    knn(q, q, 4, max_block=50_000)
+    assert max(seen) <= 50_000 and len(seen) > 1
+
+
+def test_knn_large_cloud_runs_in_blocks():
+    xyz = torch.rand(1, 16384, 3, generator=torch.Generator().manual_seed(3))
+    d2, idx = knn(xyz[:, :64], xyz, 4, max_block=1 << 20)
+    assert torch.equal(idx[0, :, 0], torch.arange(64))  # each point is its own nearest neighbour
+    assert (d2[..., 0] < 1e-6).all()
+
+
+def test_gather_matches_indexing():
+    x = torch.arange(2 * 5 * 3.0).reshape(2, 5, 3)
+    idx = torch.tensor([[[4, 0], [1, 1]], [[2, 3], [0, 4]]])
+    out = gather(x, idx)
+    for b in range(2):
+        assert torch.equal(out[b], x[b][idx[b]])
+
+
+def test_covariance_matches_eq5():
+    p = torch.rand(4, 10, 3, dtype=torch.float64)
+    mean = p.mean(1, keepdim=True)
+    eq5 = p.transpose(1, 2) @ p / 10 - mean.transpose(1, 2) @ mean
+    assert torch.allclose(local_covariance(p), eq5, atol=1e-12)
+
+
+def test_normal_of_noisy_plane_within_two_degrees():
+    g = torch.Generator().manual_seed(4)
+    n_true = torch.tensor([1.0, 2.0, 2.0]) / 3
+    u = torch.tensor([2.0, -1.0, 0.0]) / math.sqrt(5)
+    v = torch.linalg.cross(n_true, u)
+    a, b = torch.rand(50, 32, 1, generator=g) * 2 - 1, torch.rand(50, 32, 1, generator=g) * 2 - 1
+    pts = a * u + b * v + 0.005 * torch.randn(50, 32, 1, generator=g) * n_true
+    normal, curv = normal_curvature(pts)
+    angle = torch.rad2deg(torch.arccos((normal @ n_true).abs().clamp(max=1)))
+    assert angle.max() < 2.0
+    assert torch.allclose(normal.norm(dim=-1), torch.ones(50))
+    assert torch.allclose(curv.sum(-1), torch.ones(50))
+
+
+def test_curvature_plane_below_sphere():
+    # Theory: a flat patch has no spread along its normal (c3 = 0); on a sphere of radius 1 the
+    # spread along the normal grows with the patch's angular size, up to c3 ~ 1/3 for the whole
+    # sphere.
+    g = torch.Generator().manual_seed(5)
+    plane = torch.cat([torch.rand(20, 40, 2, generator=g), torch.zeros(20, 40, 1)], -1)
+    sphere = torch.nn.functional.normalize(torch.randn(20, 400, 3, generator=g), dim=-1)
+    cloud = torch.nn.functional.normalize(torch.randn(40000, 3, generator=g), dim=-1)
+    caps = [cloud[cloud[:, 2] > h][:800].reshape(20, 40, 3) for h in (0.9, 0.5)]
+    c3 = [normal_curvature(p)[1][:, 2] for p in (plane, *caps, sphere)]
+    assert (c3[0] < 1e-6).all()
+    assert (c3[0] < c3[1]).all() and (c3[1] < c3[2]).all() and c3[2].mean() < c3[3].mean()
+    assert (c3[3] > 0.15).all()
+    _, c_plane = normal_curvature(plane)
+    assert (c_plane[:, 0] >= c_plane[:, 1]).all() and (c_plane[:, 1] >= c_plane[:, 2]).all()
+
+
+@pytest.mark.parametrize("kind", ["duplicate", "collinear", "coplanar", "single"])
+def test_geometry_degenerate_is_finite(kind):
+    if kind == "duplicate":
+        p = torch.ones(3, 16, 3)
+    elif kind == "collinear":
+        p = torch.linspace(0, 1, 16).view(1, 16, 1) * torch.tensor([1.0, 2.0, 3.0])
+    elif kind == "coplanar":
+        p = torch.cat([torch.rand(2, 16, 2), torch.full((2, 16, 1), 5.0)], -1)
+    else:
+        p = torch.rand(2, 1, 3)
+    normal, curv = normal_curvature(p)
+    assert torch.isfinite(normal).all() and torch.isfinite(curv).all()
+    assert torch.allclose(normal.norm(dim=-1), torch.ones(normal.shape[:-1]))
+    assert torch.allclose(curv.sum(-1), torch.ones(curv.shape[:-1]))
+    if kind == "duplicate":
+        assert torch.allclose(curv, torch.full_like(curv, 1 / 3))
+    if kind == "coplanar":
+        assert torch.allclose(normal, torch.tensor([0.0, 0.0, 1.0]).expand_as(normal), atol=1e-5)
+
+
+def test_pose_matches_formula():
+    x = torch.rand(2, 5, 3, dtype=torch.float64)
+    out_dim, alpha, beta = 12, 1000.0, 100.0
+    out = pose(x, out_dim, alpha, beta)
+    F = out_dim // 6
+    for d in range(3):
+        for m in range(F):
+            arg = beta * x[..., d] / alpha ** (m / F)
+            assert torch.allclose(out[..., d * 2 * F + m], torch.sin(arg))
+            assert torch.allclose(out[..., d * 2 * F + F + m], torch.cos(arg))
+    with pytest.raises(ValueError, match="multiple"):
+        pose(x, 10)
+
+
+def test_interpolation_exact_on_known_points_and_hand_case():
+    g = torch.Generator().manual_seed(6)
+    src = torch.rand(2, 20, 3, generator=g, dtype=torch.float64)
+    feat = torch.rand(2, 20, 5, generator=g, dtype=torch.float64)
+    assert torch.allclose(three_nn_interpolate(src, src, feat), feat, atol=1e-6)
+    # one query at distances 1, 2, 3 (squared 1, 4, 9) from three sources
+    src = torch.tensor([[[1.0, 0, 0], [0, 2.0, 0], [0, 0, 3.0], [10.0, 10, 10]]], dtype=torch.float64)
+    feat = torch.tensor([[[1.0], [2.0], [3.0], [100.0]]], dtype=torch.float64)
+    w = torch.tensor([1.0, 1 / 4, 1 / 9])
+    expected = (w * torch.tensor([1.0, 2.0, 3.0])).sum() / w.sum()
+    out = three_nn_interpolate(torch.zeros(1, 1, 3, dtype=torch.float64), src, feat)
+    assert torch.allclose(out.flatten(), expected.double(), atol=1e-6)
