@@ -7,9 +7,9 @@ import sys
 
 from .. import __version__
 from . import eval as eval_cmd
-from . import info, predict, train
+from . import bench, info, predict, train
 
-COMMANDS = (train, eval_cmd, predict, info)
+COMMANDS = (train, eval_cmd, predict, info, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,6 +23,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from ..engine.runtime import tune_allocator
+
+    tune_allocator()
     try:
         return int(args.run(args) or 0)
     except (ValueError, FloatingPointError, ImportError, OSError) as err:

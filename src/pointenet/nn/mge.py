@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from ..ops import farthest_point_sample, gather, knn, normal_curvature, pose
-from .layers import LinearBN, ResidualBlock
+from .layers import LinearBN, ResidualBlock, batch_norm_rows, folded
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -18,9 +18,11 @@ OFFSET_NORMS = ("std", "maxabs")
 def max_mean_pool(x: torch.Tensor, dim: int = -2) -> torch.Tensor:
     """Aggregation used throughout PointeNet and Point-NN: ``max + mean`` over ``dim``.
 
-    Shapes: ``[..., K, C] -> [..., C]`` for the default ``dim=-2``.
+    Shapes: ``[..., K, C] -> [..., C]`` for the default ``dim=-2``. (With gradients, ``max`` with
+    indices is used: its backward scatters to the arg-max instead of building an equality mask.)
     """
-    return x.amax(dim) + x.mean(dim)
+    peak = x.max(dim).values if x.requires_grad else x.amax(dim)
+    return peak + x.mean(dim)
 
 
 def normalise_offsets(rel: torch.Tensor, mode: str = "std", eps: float = 1e-5) -> torch.Tensor:
@@ -58,16 +60,34 @@ class SpatialEncoding(nn.Module):
         self.linear = LinearBN(2 * in_dim, out_dim)
         self.in_dim, self.out_dim, self.alpha, self.beta, self.use_pose = in_dim, out_dim, alpha, beta, use_pose
 
-    def forward(self, feat: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
-                offsets: torch.Tensor) -> torch.Tensor:
-        w_nbr, w_ctr = self.linear.linear.weight.split(self.in_dim, dim=1)
-        nbr = gather(feat @ w_nbr.T, nbr_idx)
-        f = nbr + (gather(feat, ctr_idx) @ w_ctr.T).unsqueeze(-2)
-        f = self.linear.bn(f.reshape(-1, self.out_dim)).reshape(f.shape).relu_()
+    def project(self, feat: torch.Tensor, ctr_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The two halves of the linear: ``W_n f`` for every point ``[B, N, D]`` and ``W_c f_c (+ the
+        folded batch-norm shift in eval mode)`` for every centre ``[B, G, D]``."""
+        lin, bn = self.linear.linear, self.linear.bn
+        weight, shift = (lin.weight, None) if bn.training else folded(lin, bn)
+        w_nbr, w_ctr = weight.split(self.in_dim, dim=1)
+        ctr = gather(feat, ctr_idx) @ w_ctr.T
+        return feat @ w_nbr.T, ctr if shift is None else ctr + shift
+
+    def encode(self, proj: torch.Tensor, ctr: torch.Tensor, nbr_idx: torch.Tensor,
+               offsets: torch.Tensor) -> torch.Tensor:
+        """Eq. 4 for the neighbourhoods ``nbr_idx [B, g, K]`` of centres ``ctr [B, g, D]``, from the
+        projections of :meth:`project`. Returns ``[B, g, K, D]``."""
+        bn = self.linear.bn
+        f = gather(proj, nbr_idx)
+        if bn.training:
+            f = f + ctr.unsqueeze(-2)
+            f = batch_norm_rows(f.reshape(-1, self.out_dim), bn, relu=True).reshape(f.shape)
+        else:
+            f = f.add_(ctr.unsqueeze(-2)).relu_()
         if not self.use_pose:
             return f
         w = pose(offsets, self.out_dim, self.alpha, self.beta)
-        return (f + w).mul_(w)
+        return (f + w) * w if torch.is_grad_enabled() else f.add_(w).mul_(w)
+
+    def forward(self, feat: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
+                offsets: torch.Tensor) -> torch.Tensor:
+        return self.encode(*self.project(feat, ctr_idx), nbr_idx, offsets)
 
 
 class SurfaceEmbedding(nn.Module):
@@ -143,14 +163,27 @@ class MLGA(nn.Module):
                 raise ValueError(f"unknown aggregation {cfg.aggregation!r}; choose 'maa' or 'concat'")
             self.aggregate = agg(d, 1 + len(alloc), cfg.maa_tail)
 
+    #: In eval mode (no gradients), neighbourhoods are processed in chunks of about this many
+    #: bytes per intermediate tensor, so that the elementwise passes run in cache (exact: every
+    #: neighbourhood is independent once the batch norms are folded).
+    chunk_bytes = 1 << 21
+
+    def _chunks(self, shape: torch.Size) -> list[slice]:
+        B, G, K = shape
+        if self.training or torch.is_grad_enabled():
+            return [slice(0, G)]
+        step = max(1, self.chunk_bytes // (4 * B * K * self.cfg.out_dim))
+        return [slice(i, i + step) for i in range(0, G, step)]
+
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor,
                 nbr_idx: torch.Tensor) -> torch.Tensor:
         """Args: xyz ``[B, N, 3]``, feat ``[B, N, C]``, ctr_idx ``[B, G]``, nbr_idx ``[B, G, K]``
         (nearest first). Returns ``[B, G, out_dim]``."""
         ctr_xyz, nbr_xyz = gather(xyz, ctr_idx), gather(xyz, nbr_idx)
         offsets = normalise_offsets(nbr_xyz - ctr_xyz.unsqueeze(-2), self.cfg.offset_norm)
-        f = self.spatial(feat, ctr_idx, nbr_idx, offsets)
-        f = max_mean_pool(self.blocks(f))
+        proj, ctr = self.spatial.project(feat, ctr_idx)
+        f = torch.cat([max_mean_pool(self.blocks(self.spatial.encode(proj, ctr[:, s], nbr_idx[:, s], offsets[:, s])))
+                       for s in self._chunks(nbr_idx.shape)], 1)
         if not self.surface:
             return f
         normal, curvature = normal_curvature(nbr_xyz[:, :, : self.cfg.surface_neighbours])

@@ -20,6 +20,9 @@ def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"gather expects x of shape [B, N, C], got {list(x.shape)}")
     if idx.shape[0] != x.shape[0]:
         raise ValueError(f"batch sizes differ: x has {x.shape[0]}, idx has {idx.shape[0]}")
-    B, _, C = x.shape
-    flat = idx.reshape(B, -1, 1).expand(-1, -1, C)
-    return torch.gather(x, 1, flat).reshape(*idx.shape, C)
+    B, N, C = x.shape
+    if x.requires_grad and torch.is_grad_enabled():  # gather's backward is the faster one
+        flat = idx.reshape(B, -1, 1).expand(-1, -1, C)
+        return torch.gather(x, 1, flat).reshape(*idx.shape, C)
+    rows = idx + torch.arange(B, device=idx.device).view(B, *[1] * (idx.dim() - 1)) * N
+    return x.reshape(B * N, C).index_select(0, rows.reshape(-1)).reshape(*idx.shape, C)

@@ -24,6 +24,11 @@ def pose(x: torch.Tensor, out_dim: int, alpha: float = 1000.0, beta: float = 100
     if out_dim % (2 * D) != 0:
         raise ValueError(f"PosE out_dim ({out_dim}) must be a multiple of 2 x input dims ({2 * D})")
     F = out_dim // (2 * D)
-    freq = alpha ** (torch.arange(F, device=x.device, dtype=x.dtype) / F)
-    angle = (beta * x).unsqueeze(-1) / freq  # [..., D, F]
-    return torch.cat([angle.sin(), angle.cos()], -1).flatten(-2)
+    inv_freq = beta / alpha ** (torch.arange(F, device=x.device, dtype=x.dtype) / F)
+    angle = x.unsqueeze(-1) * inv_freq  # [..., D, F]
+    if torch.is_grad_enabled() and x.requires_grad:
+        return torch.cat([angle.sin(), angle.cos()], -1).flatten(-2)
+    out = x.new_empty(*x.shape, 2 * F)
+    torch.sin(angle, out=out[..., :F])
+    torch.cos(angle, out=out[..., F:])
+    return out.flatten(-2)

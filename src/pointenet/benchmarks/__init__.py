@@ -1,0 +1,1 @@
+"""Benchmarks: the literal reference implementation and the side-by-side timing runner."""

@@ -1,0 +1,108 @@
+"""Side-by-side timing of the fast models against the literal reference, in one process.
+
+Every figure is the median of ``repeat`` runs, fast and reference interleaved run by run, so that
+a noisy shared machine slows both alike; speed-ups are ratios of those medians.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Any, Callable
+
+import torch
+
+from ..models import create_model
+from .reference import reference_from
+
+
+def _median_times(fns: dict[str, Callable[[], None]], repeat: int) -> dict[str, float]:
+    for fn in fns.values():  # warm-up
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            times[k].append(time.perf_counter() - start)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def _calibrated(preset: str, device: torch.device) -> torch.nn.Module:
+    """The preset's model with non-trivial batch-norm statistics (a few train-mode passes)."""
+    torch.manual_seed(0)
+    model = create_model(preset=preset).to(device)
+    n = model.num_points
+    with torch.no_grad():
+        for _ in range(2):
+            model(torch.rand(8, n, 3, device=device))
+    return model
+
+
+def _train_step(model: torch.nn.Module, x: torch.Tensor) -> Callable[[], None]:
+    opt = torch.optim.SGD(model.parameters(), lr=1e-4, momentum=0.9)
+    target = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        torch.nn.functional.cross_entropy(model(x), target).backward()
+        opt.step()
+    return step
+
+
+def compare(preset: str = "modelnet40", batch: int = 16, repeat: int = 5,
+            device: str = "cpu") -> dict[str, Any]:
+    """Latency (batch 1 and ``batch``), throughput, training-step time and output difference of
+    the fast model and the literal reference with the same weights."""
+    dev = torch.device(device)
+    fast = _calibrated(preset, dev).eval()
+    ref = reference_from(fast).to(dev).eval()
+    g = torch.Generator().manual_seed(1)
+    x1 = torch.rand(1, fast.num_points, 3, generator=g).to(dev)
+    xb = torch.rand(batch, fast.num_points, 3, generator=g).to(dev)
+    with torch.no_grad():
+        a, b = fast(xb), ref(xb)
+        max_rel = float((a - b).abs().max() / b.abs().max().clamp_min(1e-12))
+
+        def infer(m, x):
+            return lambda: m(x)
+        t1 = _median_times({"fast": infer(fast, x1), "ref": infer(ref, x1)}, repeat)
+        tb = _median_times({"fast": infer(fast, xb), "ref": infer(ref, xb)}, repeat)
+    fast.train()
+    ref.train()
+    tt = _median_times({"fast": _train_step(fast, xb), "ref": _train_step(ref, xb)}, max(3, repeat // 2))
+    out: dict[str, Any] = {"preset": preset, "device": str(dev), "batch": batch, "repeat": repeat,
+                           "threads": torch.get_num_threads(), "max_rel_diff": max_rel}
+    for name in ("fast", "ref"):
+        out[f"{name}_latency_b1_ms"] = 1000 * t1[name]
+        out[f"{name}_latency_b{batch}_ms"] = 1000 * tb[name]
+        out[f"{name}_throughput"] = batch / tb[name]
+        out[f"{name}_train_step_ms"] = 1000 * tt[name]
+    out["speedup_infer_b1"] = t1["ref"] / t1["fast"]
+    out["speedup_infer"] = tb["ref"] / tb["fast"]
+    out["speedup_train"] = tt["ref"] / tt["fast"]
+    return out
+
+
+def scene_mge(points: int = 16384, preset: str = "modelnet40", repeat: int = 3,
+              device: str = "cpu") -> dict[str, Any]:
+    """Eval-mode MGE of the preset's encoder settings over one LiDAR-sized cloud, first stage
+    sampling ``points / 4`` centres (16,384 -> 4,096)."""
+    from ..models.registry import load_preset
+    from ..nn import MGE
+
+    spec = load_preset(preset)["model"]
+    stage = {k: spec[k] for k in ("alpha", "beta", "aggregation", "maa_tail", "surface_embedding", "offset_norm")
+             if k in spec}
+    torch.manual_seed(0)
+    enc = MGE(3, spec["embed_dim"], spec["k"], [4, 2, 2, 2], spec["dim_expansion"], spec["blocks"],
+              spec["surface_neighbours"], **stage).to(device).eval()
+    g = torch.Generator().manual_seed(2)
+    xyz = (torch.rand(1, points, 3, generator=g) * torch.tensor([70.0, 80.0, 4.0])).to(device)
+    with torch.no_grad():
+        t = _median_times({"mge": lambda: enc(xyz, xyz)}, repeat)["mge"]
+        levels = enc(xyz, xyz)
+    return {"points": points, "centres": levels[1][0].shape[1], "scene_mge_ms": 1000 * t,
+            "feature_shape": list(levels[-1][1].shape)}
