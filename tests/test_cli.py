@@ -88,3 +88,38 @@ def test_train_on_folder_tree(capsys, tmp_path):
     assert code == 0 and "test_oa" in metrics
     ckpt_classes = __import__("torch").load(tmp_path / "run" / "best.pt", weights_only=True)["classes"]
     assert ckpt_classes == ["class0", "class1", "class2"]
+
+
+TINY_SEG = ["model.num_points=128", "data.num_points=128", "model.embed_dim=12", "model.k=8",
+            "model.reducers=[4,4]", "model.dim_expansion=[2,2]", "model.blocks=[1,1]",
+            "model.surface_neighbours=[8,null]", "model.decoder_dims=[24,16]", "model.decoder_blocks=[1,1]",
+            "data.train_size=32", "data.val_size=8", "data.test_size=8", "train.batch_size=8", "train.epochs=1"]
+
+
+def test_partseg_train_eval_predict_on_synthetic_parts(capsys, tmp_path):
+    out = tmp_path / "seg"
+    code, text, err = run(capsys, "train", "--preset", "synthetic-parts", "--out", str(out), "--no-progress",
+                          "--json", *TINY_SEG)
+    metrics = json.loads(text.strip().splitlines()[-1])
+    assert code == 0, err
+    assert metrics["task"] == "partseg" and 0.0 <= metrics["test_inst_miou"] <= 1.0
+    for protocol in ("pointnet2", "release"):
+        code, text, _ = run(capsys, "eval", "--checkpoint", str(out / "best.pt"), "--protocol", protocol, "--json")
+        res = json.loads(text)
+        assert code == 0 and res["protocol"] == protocol and 0.0 <= res["inst_miou"] <= 1.0
+    code, text, _ = run(capsys, "eval", "--checkpoint", str(out / "best.pt"), "--json")
+    assert json.loads(text)["inst_miou"] == pytest.approx(metrics["test_inst_miou"])
+    from pointenet.data.synthetic_parts import make_part_sample
+
+    pts, seg, cat = make_part_sample(0, "test", 128)
+    np.save(tmp_path / "obj.npy", pts)
+    name = ["table", "lamp", "mushroom", "rocket"][cat]
+    code, text, _ = run(capsys, "predict", "--checkpoint", str(out / "best.pt"), str(tmp_path / "obj.npy"),
+                        "--category", name, "--save-labels", str(tmp_path / "labels"), "--json")
+    line = json.loads(text)
+    labels = np.loadtxt(line["labels"], dtype=int)
+    parts = {0: [0, 1], 1: [2, 3, 4], 2: [5, 6], 3: [7, 8, 9]}[cat]
+    assert code == 0 and len(labels) == 128 and set(labels) <= set(parts)
+    assert sum(line["parts"].values()) == 128
+    code, _, err = run(capsys, "predict", "--checkpoint", str(out / "best.pt"), str(tmp_path / "obj.npy"))
+    assert code == 2 and "--category" in err

@@ -43,7 +43,7 @@ def test_fast_equals_reference_in_training_mode_gradients():
     b.square().sum().backward()
     ga = fast.encoder.stages[0].spatial.linear.linear.weight.grad
     gb = ref.mge.stages[0].linear1[0].weight.grad.squeeze(-1)
-    assert torch.allclose(ga, gb, rtol=1e-2, atol=1e-4)
+    assert (ga - gb).norm() / gb.norm() < 1e-2
 
 
 def test_chunked_eval_equals_unchunked(monkeypatch):

@@ -22,7 +22,7 @@ data:
   spec: folder
   num_points: 512
 train:
-  epochs: 40
+  epochs: 25
   batch_size: 32
   optimizer: sgd
   lr: 0.1

@@ -34,3 +34,8 @@ train:
   scheduler: step
   step_size: 40
   gamma: 0.5
+  label_smoothing: 0.0
+  augment: [scale_translate]
+  scale_range: [0.6667, 1.5]
+  translate_range: 0.2
+  miou_protocol: pointnet2  # or 'release' (parts absent from the ground truth skipped)

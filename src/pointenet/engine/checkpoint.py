@@ -71,3 +71,28 @@ def model_from_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint")
         raise ValueError(f"{path}: the weights do not fit the model it describes (written by pointenet "
                          f"{ckpt.get('version')}, this is {__version__}): {detail}") from err
     return model.eval()
+
+
+def shipped_models() -> list[str]:
+    """Names of the checkpoints shipped in the package (``pointenet/weights/*.pt``)."""
+    from importlib import resources
+
+    root = resources.files("pointenet") / "weights"
+    if not root.is_dir():
+        return []
+    return sorted(p.name[:-3] for p in root.iterdir() if p.name.endswith(".pt"))
+
+
+def open_model(checkpoint: str | None, shipped: str | None = None) -> tuple[torch.nn.Module, dict[str, Any], str]:
+    """``(model in eval mode, checkpoint dict, display name)`` from a checkpoint path or the name of
+    a shipped model."""
+    if shipped is not None:
+        from importlib import resources
+
+        if shipped not in shipped_models():
+            raise ValueError(f"no shipped model {shipped!r}; available: {', '.join(shipped_models()) or 'none'}")
+        with resources.as_file(resources.files("pointenet") / "weights" / f"{shipped}.pt") as path:
+            ckpt = load_checkpoint(path)
+        return model_from_checkpoint(ckpt, shipped), ckpt, shipped
+    ckpt = load_checkpoint(checkpoint)
+    return model_from_checkpoint(ckpt, checkpoint), ckpt, str(checkpoint)

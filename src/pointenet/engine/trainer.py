@@ -18,10 +18,8 @@ from tqdm import tqdm
 
 from ..data.spec import build_dataset
 from ..models import create_model
-from ..tasks import classification as task
+from ..tasks import task_for
 from .checkpoint import load_checkpoint, save_checkpoint
-
-LOG_FIELDS = ["epoch", "lr", "train_loss", "train_oa", "val_oa", "val_macc", "seconds"]
 
 
 def seed_everything(seed: int) -> torch.Generator:
@@ -57,31 +55,42 @@ def _loader(ds, batch_size: int, shuffle: bool, generator=None) -> DataLoader:
     return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=shuffle, generator=generator)
 
 
+def data_options(data_cfg: dict[str, Any]) -> dict[str, Any]:
+    """The loader options of a config's ``data`` section (everything but ``spec`` and ``num_points``)."""
+    return {k: v for k, v in data_cfg.items() if k not in ("spec", "num_points")}
+
+
+def build_split(cfg: dict[str, Any], split: str, spec: str | None = None):
+    d = cfg["data"]
+    n = int(d.get("num_points", cfg["model"].get("num_points", 1024)))
+    return build_dataset(spec or d["spec"], split, n, seed=int(cfg["train"].get("seed", 0)), **data_options(d))
+
+
 class Trainer:
-    """Trains a classifier as the config says and writes ``out/{config.yaml, last.pt, best.pt,
-    log.csv, metrics.json}``."""
+    """Trains a model as the config says (the task follows from the model: classification or part
+    segmentation) and writes ``out/{config.yaml, last.pt, best.pt, log.csv, metrics.json}``."""
 
     def __init__(self, cfg: dict[str, Any], out: str | Path, progress: bool = True):
         self.cfg, self.out, self.progress = cfg, Path(out), progress
         t, d = cfg.setdefault("train", {}), cfg.setdefault("data", {})
         t.setdefault("seed", 0)
+        self.task_name, self.task = task_for(cfg["model"]["name"])
         self.generator = seed_everything(int(t["seed"]))
-        n = int(d.get("num_points", cfg["model"].get("num_points", 1024)))
-        opts = {k: v for k, v in d.items() if k.endswith("_size")}
-        self.train_set = build_dataset(d["spec"], "train", n, seed=int(t["seed"]), **opts)
-        self.val_set = build_dataset(d["spec"], "val", n, seed=int(t["seed"]), **opts)
-        spec = {k: v for k, v in cfg["model"].items()}
-        spec["num_classes"] = self.train_set.num_classes
-        spec["num_points"] = n
+        self.train_set, self.val_set = build_split(cfg, "train"), build_split(cfg, "val")
+        spec = dict(cfg["model"], **self.task.model_args(self.train_set))
+        spec["num_points"] = int(d.get("num_points", spec.get("num_points", 1024)))
         cfg["model"] = spec
         self.model = create_model(**spec)
         self.opt = make_optimizer(self.model.parameters(), t)
         self.sched = make_scheduler(self.opt, t)
-        self.epoch, self.best = 0, {"val_oa": -1.0, "epoch": 0}
+        self.key = f"val_{self.task.PRIMARY}"
+        self.log_fields = (["epoch", "lr", "train_loss", "train_acc"]
+                           + [f"val_{m}" for m in self.task.LOG_METRICS] + ["seconds"])
+        self.epoch, self.best = 0, {self.key: -1.0, "epoch": 0}
 
     def state(self) -> dict[str, Any]:
-        return {"task": "classification", "model_config": self.cfg["model"], "config": self.cfg,
-                "classes": list(self.train_set.classes), "model": self.model.state_dict(),
+        return {"task": self.task_name, "model_config": self.cfg["model"], "config": self.cfg,
+                **self.task.dataset_info(self.train_set), "model": self.model.state_dict(),
                 "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
                 "epoch": self.epoch, "best": self.best,
                 "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state()}}
@@ -106,13 +115,13 @@ class Trainer:
         log = self.out / "log.csv"
         if self.epoch == 0 or not log.exists():
             with log.open("w", newline="") as fh:
-                csv.writer(fh).writerow(LOG_FIELDS)
+                csv.writer(fh).writerow(self.log_fields)
         bs = int(t["batch_size"])
         val_loader = _loader(self.val_set, bs, False)
         while self.epoch < int(t["epochs"]):
             row = self._epoch(_loader(self.train_set, bs, True, self.generator), val_loader)
             with log.open("a", newline="") as fh:
-                csv.writer(fh).writerow([row[k] for k in LOG_FIELDS])
+                csv.writer(fh).writerow([row[k] for k in self.log_fields])
             save_checkpoint(self.out / "last.pt", self.state())
             if stop_after is not None and self.epoch >= stop_after:
                 return {}
@@ -126,7 +135,7 @@ class Trainer:
         bar = tqdm(train_loader, desc=f"epoch {self.epoch + 1}/{t['epochs']}", disable=not self.progress,
                    leave=False)
         for batch in bar:
-            loss, ok, n = task.training_loss(self.model, batch, t, self.generator)
+            loss, ok, n = self.task.training_loss(self.model, batch, t, self.generator)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at epoch {self.epoch + 1}; the last good "
                                          f"checkpoint is {self.out / 'last.pt'}")
@@ -137,35 +146,41 @@ class Trainer:
             bar.set_postfix(loss=f"{total / seen:.3f}", acc=f"{correct / seen:.3f}")
         self.sched.step()
         self.epoch += 1
-        val = task.evaluate(self.model, val_loader, self.train_set.num_classes)
-        if val["oa"] > self.best["val_oa"]:
-            self.best = {"val_oa": val["oa"], "val_macc": val["macc"], "epoch": self.epoch}
+        val = self.task.evaluate(self.model, val_loader, self.val_set, **self._eval_options())
+        vals = {f"val_{m}": val[m] for m in self.task.LOG_METRICS}
+        if vals[self.key] > self.best[self.key]:
+            self.best = dict(vals, epoch=self.epoch)
             save_checkpoint(self.out / "best.pt", self.state())
         row = {"epoch": self.epoch, "lr": lr, "train_loss": total / max(seen, 1),
-               "train_oa": correct / max(seen, 1), "val_oa": val["oa"], "val_macc": val["macc"],
-               "seconds": round(time.time() - start, 2)}
+               "train_acc": correct / max(seen, 1), **vals, "seconds": round(time.time() - start, 2)}
         if self.progress:
-            tqdm.write(f"epoch {self.epoch}: loss {row['train_loss']:.4f} train OA {row['train_oa']:.4f} "
-                       f"val OA {val['oa']:.4f} mAcc {val['macc']:.4f} ({row['seconds']}s)")
+            shown = "  ".join(f"{k} {v:.4f}" for k, v in vals.items())
+            tqdm.write(f"epoch {self.epoch}: loss {row['train_loss']:.4f} train acc {row['train_acc']:.4f} "
+                       f"{shown} ({row['seconds']}s)")
         return row
+
+    def _eval_options(self, final: bool = False) -> dict[str, Any]:
+        t = self.cfg["train"]
+        opts = {"protocol": t.get("miou_protocol", "pointnet2"), "seed": int(t["seed"])}
+        if final:
+            opts["voting"] = int(t.get("voting", 0))
+        return opts
 
     def finish(self) -> dict[str, Any]:
         """Evaluate ``best.pt`` on the test split (when the data set has one) and write metrics.json."""
         from .checkpoint import model_from_checkpoint
 
         best = model_from_checkpoint(load_checkpoint(self.out / "best.pt"), self.out / "best.pt")
-        metrics = {"best_epoch": self.best["epoch"], "val_oa": self.best["val_oa"],
-                   "val_macc": self.best.get("val_macc"), "epochs": self.epoch,
+        metrics = {"task": self.task_name, "best_epoch": self.best["epoch"], "epochs": self.epoch,
+                   **{k: v for k, v in self.best.items() if k != "epoch"},
                    "params": sum(p.numel() for p in best.parameters() if p.requires_grad)}
-        d, t = self.cfg["data"], self.cfg["train"]
         try:
-            test = build_dataset(d["spec"], "test", int(d.get("num_points", 1024)), seed=int(t["seed"]),
-                                 **{k: v for k, v in d.items() if k.endswith("_size")})
+            test = build_split(self.cfg, "test")
         except ValueError:
             test = None
         if test is not None:
-            res = task.evaluate(best, _loader(test, int(t["batch_size"]), False), self.train_set.num_classes,
-                                voting=int(t.get("voting", 0)), seed=int(t["seed"]))
-            metrics.update(test_oa=res["oa"], test_macc=res["macc"])
+            res = self.task.evaluate(best, _loader(test, int(self.cfg["train"]["batch_size"]), False), test,
+                                     **self._eval_options(final=True))
+            metrics.update({f"test_{m}": res[m] for m in self.task.LOG_METRICS})
         (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
         return metrics

@@ -121,8 +121,12 @@ class PointeNetPartSeg(nn.Module):
                              f"got {list(category.shape)}")
         return category.float()
 
+    def min_points(self) -> int:
+        """Fewest points per cloud the network can group."""
+        return self.encoder.min_points()
+
     def forward(self, points: torch.Tensor, category: torch.Tensor) -> torch.Tensor:
-        check_input(points, self.encoder.min_points())
+        check_input(points, self.min_points())
         levels = self.encoder(points[..., :3], input_features(points, self.input_features))[::-1]
         x = levels[0][1]
         for i, fp in enumerate(self.decoder):

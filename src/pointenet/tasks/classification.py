@@ -10,6 +10,19 @@ from torch import nn
 from ..data.transforms import scale_translate, shuffle_points
 from ..metrics import confusion_matrix, mean_class_accuracy, overall_accuracy
 
+PRIMARY = "oa"
+LOG_METRICS = ("oa", "macc")
+
+
+def model_args(dataset) -> dict[str, Any]:
+    """Model arguments that come from the data set."""
+    return {"num_classes": dataset.num_classes}
+
+
+def dataset_info(dataset) -> dict[str, Any]:
+    """What a checkpoint must remember of its training data to predict on its own."""
+    return {"classes": list(dataset.classes)}
+
 
 def smoothed_cross_entropy(logits: torch.Tensor, target: torch.Tensor, eps: float = 0.2) -> torch.Tensor:
     """Label-smoothing cross-entropy of the authors' release: the true class gets ``1 - eps``, each
@@ -55,8 +68,8 @@ def predict_logits(model: nn.Module, points: torch.Tensor, voting: int = 0,
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, loader, num_classes: int, voting: int = 0, seed: int = 0,
-             progress: bool = False) -> dict[str, Any]:
+def evaluate(model: nn.Module, loader, dataset, voting: int = 0, seed: int = 0,
+             progress: bool = False, **_) -> dict[str, Any]:
     """OA and mAcc of ``model`` over ``loader``; returns ``dict(oa, macc, confusion)``."""
     from tqdm import tqdm
 
@@ -66,5 +79,5 @@ def evaluate(model: nn.Module, loader, num_classes: int, voting: int = 0, seed: 
     for batch in tqdm(loader, desc="eval", leave=False, disable=not progress):
         preds.append(predict_logits(model, batch["points"], voting, g).argmax(-1))
         targets.append(batch["label"])
-    cm = confusion_matrix(torch.cat(preds), torch.cat(targets), num_classes)
+    cm = confusion_matrix(torch.cat(preds), torch.cat(targets), dataset.num_classes)
     return {"oa": overall_accuracy(cm), "macc": mean_class_accuracy(cm), "confusion": cm}

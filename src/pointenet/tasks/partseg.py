@@ -1,0 +1,66 @@
+"""Part segmentation: the batch, the loss, augmentation and part mIoU evaluation (both protocols)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..data.transforms import scale_translate, shuffle_points
+from ..metrics.segmentation import IoUAccumulator, restrict_to_category
+
+PRIMARY = "inst_miou"
+LOG_METRICS = ("inst_miou", "cls_miou", "accuracy")
+
+
+def model_args(dataset) -> dict[str, Any]:
+    """Model arguments that come from the data set."""
+    return {"num_parts": dataset.num_parts, "num_categories": dataset.num_categories}
+
+
+def dataset_info(dataset) -> dict[str, Any]:
+    """What a checkpoint must remember of its training data to predict on its own."""
+    return {"categories": list(dataset.categories), "parts_of_category": [list(p) for p in dataset.parts_of_category]}
+
+
+def augment(batch: dict, train_cfg: dict[str, Any], generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    points, seg = batch["points"], batch["seg"]
+    for name in train_cfg.get("augment", []):
+        if name == "scale_translate":
+            points = scale_translate(points, generator, tuple(train_cfg.get("scale_range", (2 / 3, 3 / 2))),
+                                     float(train_cfg.get("translate_range", 0.2)))
+        elif name == "shuffle":
+            points, seg = shuffle_points(points, generator, seg)
+        else:
+            raise ValueError(f"unknown augmentation {name!r}; choose from scale_translate, shuffle")
+    return points, seg
+
+
+def training_loss(model: nn.Module, batch: dict, train_cfg: dict[str, Any],
+                  generator: torch.Generator) -> tuple[torch.Tensor, int, int]:
+    """Cross-entropy over all points of a batch, with the number of correct points and points."""
+    points, seg = augment(batch, train_cfg, generator)
+    logits = model(points, batch["category"])  # [B, N, P]
+    loss = nn.functional.cross_entropy(logits.flatten(0, 1), seg.flatten(),
+                                       label_smoothing=float(train_cfg.get("label_smoothing", 0.0)))
+    return loss, int((logits.argmax(-1) == seg).sum()), seg.numel()
+
+
+@torch.no_grad()
+def evaluate(model: nn.Module, loader, dataset, protocol: str = "pointnet2", progress: bool = False,
+             **_) -> dict[str, Any]:
+    """Instance and class mIoU with the argmax restricted to each shape's category's parts.
+
+    ``protocol="pointnet2"`` (default): a part absent from both ground truth and prediction counts
+    IoU 1; ``"release"``: parts absent from the ground truth are skipped (the authors' code).
+    """
+    from tqdm import tqdm
+
+    model.eval()
+    acc = IoUAccumulator(dataset.parts_of_category, dataset.categories, protocol)
+    for batch in tqdm(loader, desc="eval", leave=False, disable=not progress):
+        logits = model(batch["points"], batch["category"])
+        acc.update(restrict_to_category(logits, batch["category"], dataset.parts_of_category),
+                   batch["seg"], batch["category"])
+    return acc.compute()
