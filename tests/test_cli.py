@@ -123,3 +123,16 @@ def test_partseg_train_eval_predict_on_synthetic_parts(capsys, tmp_path):
     assert sum(line["parts"].values()) == 128
     code, _, err = run(capsys, "predict", "--checkpoint", str(out / "best.pt"), str(tmp_path / "obj.npy"))
     assert code == 2 and "--category" in err
+
+
+def test_point_nn_baseline_through_train_and_eval(capsys, tmp_path):
+    out = tmp_path / "pnn"
+    overrides = ["model.num_points=128", "data.num_points=128", "model.num_stages=3", "model.k=8",
+                 "model.embed_dim=12", "data.train_size=96", "data.val_size=24", "data.test_size=48"]
+    code, text, err = run(capsys, "train", "--preset", "pointnn-synthetic", "--out", str(out), "--no-progress",
+                          "--json", *overrides)
+    metrics = json.loads(text.strip().splitlines()[-1])
+    assert code == 0, err
+    assert metrics["params"] == 0 and metrics["test_oa"] > 2 / 12  # training-free, still above chance
+    code, text, _ = run(capsys, "eval", "--checkpoint", str(out / "best.pt"), "--json")
+    assert code == 0 and json.loads(text)["oa"] == pytest.approx(metrics["test_oa"])

@@ -88,6 +88,7 @@ def test_outputs_written(tiny_run):
 def test_short_training_beats_chance(tmp_path):
     overrides = ["model.num_points=256", "data.num_points=256", "model.embed_dim=18", "model.k=12",
                  "model.surface_neighbours=[12,8,null,null]", "data.train_size=480", "data.val_size=120",
-                 "data.test_size=240", "train.epochs=5", "train.batch_size=24"]
+                 "data.test_size=240", "train.epochs=5", "train.batch_size=24", "train.optimizer=adamw",
+                 "train.lr=0.003", "train.weight_decay=0.01", "train.min_lr=0.0001"]
     metrics = Trainer(load_config(overrides=overrides), tmp_path, progress=False).fit()
     assert metrics["test_oa"] > 0.35  # 12 classes: chance is 0.083

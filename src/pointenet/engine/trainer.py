@@ -81,8 +81,13 @@ class Trainer:
         spec["num_points"] = int(d.get("num_points", spec.get("num_points", 1024)))
         cfg["model"] = spec
         self.model = create_model(**spec)
-        self.opt = make_optimizer(self.model.parameters(), t)
-        self.sched = make_scheduler(self.opt, t)
+        self.training_free = not any(p.requires_grad for p in self.model.parameters())
+        self.opt = self.sched = None
+        if self.training_free:  # Point-NN: one pass over the training set fills its memory
+            t["epochs"] = 1
+        else:
+            self.opt = make_optimizer(self.model.parameters(), t)
+            self.sched = make_scheduler(self.opt, t)
         self.key = f"val_{self.task.PRIMARY}"
         self.log_fields = (["epoch", "lr", "train_loss", "train_acc"]
                            + [f"val_{m}" for m in self.task.LOG_METRICS] + ["seconds"])
@@ -91,7 +96,8 @@ class Trainer:
     def state(self) -> dict[str, Any]:
         return {"task": self.task_name, "model_config": self.cfg["model"], "config": self.cfg,
                 **self.task.dataset_info(self.train_set), "model": self.model.state_dict(),
-                "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
+                "optimizer": self.opt.state_dict() if self.opt else None,
+                "scheduler": self.sched.state_dict() if self.sched else None,
                 "epoch": self.epoch, "best": self.best,
                 "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state()}}
 
@@ -100,8 +106,9 @@ class Trainer:
         if ckpt.get("model_config") != self.cfg["model"]:
             raise ValueError(f"cannot resume from {path}: it was trained with a different model config")
         self.model.load_state_dict(ckpt["model"])
-        self.opt.load_state_dict(ckpt["optimizer"])
-        self.sched.load_state_dict(ckpt["scheduler"])
+        if self.opt is not None:
+            self.opt.load_state_dict(ckpt["optimizer"])
+            self.sched.load_state_dict(ckpt["scheduler"])
         self.epoch, self.best = int(ckpt["epoch"]), dict(ckpt["best"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         self.generator.set_state(ckpt["rng"]["generator"])
@@ -127,8 +134,21 @@ class Trainer:
                 return {}
         return self.finish()
 
+    def _memorize(self, train_loader) -> None:
+        """Fill a training-free model's feature memory with the training set (no augmentation)."""
+        feats, labels = [], []
+        with torch.no_grad():
+            for batch in tqdm(train_loader, desc="memory", disable=not self.progress, leave=False):
+                feats.append(self.model.encode(batch["points"]))
+                labels.append(batch["label"])
+        self.model.memorize(torch.cat(feats), torch.cat(labels))
+
     def _epoch(self, train_loader, val_loader) -> dict[str, Any]:
         t, start = self.cfg["train"], time.time()
+        if self.training_free:
+            self._memorize(_loader(self.train_set, int(t["batch_size"]), False))
+            self.epoch += 1
+            return self._after_epoch(val_loader, 0.0, 0.0, 0, 1, start)
         self.model.train()
         lr = self.opt.param_groups[0]["lr"]
         total, correct, seen = 0.0, 0, 0
@@ -146,6 +166,9 @@ class Trainer:
             bar.set_postfix(loss=f"{total / seen:.3f}", acc=f"{correct / seen:.3f}")
         self.sched.step()
         self.epoch += 1
+        return self._after_epoch(val_loader, lr, total, correct, seen, start)
+
+    def _after_epoch(self, val_loader, lr, total, correct, seen, start) -> dict[str, Any]:
         val = self.task.evaluate(self.model, val_loader, self.val_set, **self._eval_options())
         vals = {f"val_{m}": val[m] for m in self.task.LOG_METRICS}
         if vals[self.key] > self.best[self.key]:

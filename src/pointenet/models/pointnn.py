@@ -60,6 +60,12 @@ class PointNN(nn.Module):
         self.memory = nn.functional.normalize(features.float(), dim=-1)
         self.memory_labels = labels.long()
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in ("memory", "memory_labels"):  # the memory's size is that of the stored one
+            if prefix + name in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         if self.memory.shape[0] == 0:
             raise ValueError("Point-NN has an empty feature memory: call memorize() on training features")

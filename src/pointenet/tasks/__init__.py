@@ -5,7 +5,8 @@ from types import ModuleType
 from . import classification, partseg
 
 #: The task of each registered model.
-TASK_OF_MODEL = {"pointenet-cls": "classification", "pointenet-partseg": "partseg"}
+TASK_OF_MODEL = {"pointenet-cls": "classification", "point-nn": "classification",
+                 "pointenet-partseg": "partseg"}
 TASKS: dict[str, ModuleType] = {"classification": classification, "partseg": partseg}
 
 
