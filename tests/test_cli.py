@@ -123,6 +123,11 @@ def test_partseg_train_eval_predict_on_synthetic_parts(capsys, tmp_path):
     assert sum(line["parts"].values()) == 128
     code, _, err = run(capsys, "predict", "--checkpoint", str(out / "best.pt"), str(tmp_path / "obj.npy"))
     assert code == 2 and "--category" in err
+    if __import__("importlib").util.find_spec("matplotlib"):
+        code, text, _ = run(capsys, "eval", "--checkpoint", str(out / "best.pt"), "--plots", str(tmp_path / "r"),
+                            "--per-class", "--json")
+        res = json.loads(text)
+        assert code == 0 and len(res["plots"]) == 4 and set(res["per_class"]) <= {"table", "lamp", "mushroom", "rocket"}
 
 
 def test_point_nn_baseline_through_train_and_eval(capsys, tmp_path):
@@ -136,3 +141,15 @@ def test_point_nn_baseline_through_train_and_eval(capsys, tmp_path):
     assert metrics["params"] == 0 and metrics["test_oa"] > 2 / 12  # training-free, still above chance
     code, text, _ = run(capsys, "eval", "--checkpoint", str(out / "best.pt"), "--json")
     assert code == 0 and json.loads(text)["oa"] == pytest.approx(metrics["test_oa"])
+
+
+def test_eval_per_class_and_plots(capsys, tiny_run, tmp_path):
+    pytest.importorskip("matplotlib")
+    code, text, _ = run(capsys, "eval", "--checkpoint", str(tiny_run / "best.pt"), "--per-class",
+                        "--plots", str(tmp_path / "fig"), "--json")
+    res = json.loads(text)
+    assert code == 0 and len(res["per_class"]) == 12
+    present = [v for v in res["per_class"].values() if v is not None]
+    assert all(0.0 <= v <= 1.0 for v in present)
+    assert (tmp_path / "fig" / "confusion.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tiny_run / "curves.png").is_file()

@@ -16,6 +16,9 @@ def add_parser(sub) -> None:
     p.add_argument("--protocol", choices=["pointnet2", "release"], default=None,
                    help="part mIoU protocol (segmentation; default: config)")
     p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--per-class", action="store_true", help="also print per-class accuracy / per-category mIoU")
+    p.add_argument("--plots", metavar="DIR", help="write confusion.png (classification) or part renders "
+                   "(segmentation) into DIR; needs matplotlib")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
 
@@ -39,13 +42,52 @@ def run(args) -> int:
             "protocol": args.protocol or t.get("miou_protocol", "pointnet2"), "seed": int(t.get("seed", 0))}
     res = task.evaluate(model, DataLoader(ds, batch_size=args.batch_size), ds, **opts)
     out = {"split": args.split, "samples": len(ds), **{m: res[m] for m in task.LOG_METRICS}}
+    if args.per_class:
+        out["per_class"] = _per_class(res, ds, task_name)
+    if args.plots:
+        out["plots"] = _plots(args.plots, model, ds, res, task_name)
     out.update({"voting": opts["voting"]} if task_name == "classification" else {"protocol": opts["protocol"]})
     if args.json:
         print(json.dumps(out))
     else:
         shown = "  ".join(f"{m} {res[m]:.4f}" for m in task.LOG_METRICS)
         print(f"{args.split}: {shown}  ({len(ds)} shapes)")
+        for name, value in out.get("per_class", {}).items():
+            print(f"  {name:>16}: " + ("n/a" if value is None else f"{value:.4f}"))
+        for path in out.get("plots", []):
+            print(f"wrote {path}")
     return 0
+
+
+def _per_class(res: dict, ds, task_name: str) -> dict:
+    if task_name == "partseg":
+        return dict(res["per_category"])
+    from ..metrics import per_class_accuracy
+
+    return dict(zip(ds.classes, per_class_accuracy(res["confusion"])))
+
+
+def _plots(folder: str, model, ds, res: dict, task_name: str) -> list[str]:
+    from pathlib import Path
+
+    import torch
+
+    from ..engine import plots
+    from ..metrics.segmentation import restrict_to_category
+
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    if task_name == "classification":
+        return [str(plots.confusion_png(res["confusion"], list(ds.classes), out / "confusion.png"))]
+    paths = []
+    for i in range(min(4, len(ds))):
+        item = ds[i]
+        cat = item["category"].view(1)
+        with torch.no_grad():
+            pred = restrict_to_category(model(item["points"][None], cat), cat, ds.parts_of_category)[0]
+        name = ds.categories[int(cat)]
+        paths.append(str(plots.parts_png(item["points"], item["seg"], pred, out / f"parts_{i}_{name}.png", name)))
+    return paths
 
 
 def _check_labels(model, ds, task_name: str) -> None:

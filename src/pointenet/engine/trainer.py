@@ -206,4 +206,10 @@ class Trainer:
                                      **self._eval_options(final=True))
             metrics.update({f"test_{m}": res[m] for m in self.task.LOG_METRICS})
         (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        try:  # optional figure
+            from .plots import training_curves
+
+            training_curves(self.out / "log.csv", self.out / "curves.png")
+        except ImportError:
+            pass
         return metrics
