@@ -153,3 +153,26 @@ def test_eval_per_class_and_plots(capsys, tiny_run, tmp_path):
     assert all(0.0 <= v <= 1.0 for v in present)
     assert (tmp_path / "fig" / "confusion.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tiny_run / "curves.png").is_file()
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+def test_export_matches_eager_with_another_batch_size(capsys, tiny_run, tmp_path, fmt):
+    import torch
+
+    from pointenet.engine.checkpoint import load_checkpoint, model_from_checkpoint
+
+    if fmt == "onnx":
+        pytest.importorskip("onnx")
+        ort = pytest.importorskip("onnxruntime")
+    out = tmp_path / ("m.onnx" if fmt == "onnx" else "m.pt")
+    code, _, err = run(capsys, "export", "--checkpoint", str(tiny_run / "best.pt"), "--format", fmt, "--out", str(out))
+    assert code == 0, err
+    model = model_from_checkpoint(load_checkpoint(tiny_run / "best.pt"))
+    x = torch.rand(3, model.num_points, 3, generator=torch.Generator().manual_seed(5))  # exported with batch 2
+    with torch.no_grad():
+        eager = model(x).numpy()
+        if fmt == "onnx":
+            got = ort.InferenceSession(str(out)).run(None, {"points": x.numpy()})[0]
+        else:
+            got = torch.jit.load(str(out))(x).numpy()
+    assert np.abs(got - eager).max() <= 1e-4 * max(1.0, np.abs(eager).max())

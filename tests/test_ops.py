@@ -91,6 +91,21 @@ def test_gather_matches_indexing():
         assert torch.equal(out[b], x[b][idx[b]])
 
 
+def test_jacobi_eigh_matches_lapack():
+    from pointenet.ops import sym3_eigh
+
+    g = torch.Generator().manual_seed(7)
+    a = torch.randn(500, 3, 3, generator=g, dtype=torch.float64)
+    m = a @ a.transpose(1, 2)
+    mask = torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64)
+    m[:50] = m[:50] * mask.view(1, 3, 1) * mask  # rank 2
+    vals, vecs = sym3_eigh(m)
+    ref_vals, ref_vecs = torch.linalg.eigh(m)
+    assert torch.allclose(vals, ref_vals, atol=1e-9)
+    assert torch.allclose(vecs @ torch.diag_embed(vals) @ vecs.transpose(1, 2), m, atol=1e-9)
+    assert torch.allclose((vecs * ref_vecs).sum(1).abs(), torch.ones(500, 3, dtype=torch.float64), atol=1e-6)  # same axes up to sign
+
+
 def test_covariance_matches_eq5():
     p = torch.rand(4, 10, 3, dtype=torch.float64)
     mean = p.mean(1, keepdim=True)

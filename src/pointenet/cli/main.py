@@ -7,9 +7,9 @@ import sys
 
 from .. import __version__
 from . import eval as eval_cmd
-from . import bench, info, predict, train
+from . import bench, export, info, predict, train
 
-COMMANDS = (train, eval_cmd, predict, info, bench)
+COMMANDS = (train, eval_cmd, predict, info, bench, export)
 
 
 def build_parser() -> argparse.ArgumentParser:

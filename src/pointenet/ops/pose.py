@@ -26,7 +26,7 @@ def pose(x: torch.Tensor, out_dim: int, alpha: float = 1000.0, beta: float = 100
     F = out_dim // (2 * D)
     inv_freq = beta / alpha ** (torch.arange(F, device=x.device, dtype=x.dtype) / F)
     angle = x.unsqueeze(-1) * inv_freq  # [..., D, F]
-    if torch.is_grad_enabled() and x.requires_grad:
+    if (torch.is_grad_enabled() and x.requires_grad) or torch.jit.is_tracing():
         return torch.cat([angle.sin(), angle.cos()], -1).flatten(-2)
     out = x.new_empty(*x.shape, 2 * F)
     torch.sin(angle, out=out[..., :F])
