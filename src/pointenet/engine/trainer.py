@@ -91,14 +91,14 @@ class Trainer:
         self.key = f"val_{self.task.PRIMARY}"
         self.log_fields = (["epoch", "lr", "train_loss", "train_acc"]
                            + [f"val_{m}" for m in self.task.LOG_METRICS] + ["seconds"])
-        self.epoch, self.best = 0, {self.key: -1.0, "epoch": 0}
+        self.epoch, self.best, self.history = 0, {self.key: -1.0, "epoch": 0}, []
 
     def state(self) -> dict[str, Any]:
         return {"task": self.task_name, "model_config": self.cfg["model"], "config": self.cfg,
                 **self.task.dataset_info(self.train_set), "model": self.model.state_dict(),
                 "optimizer": self.opt.state_dict() if self.opt else None,
                 "scheduler": self.sched.state_dict() if self.sched else None,
-                "epoch": self.epoch, "best": self.best,
+                "epoch": self.epoch, "best": self.best, "history": self.history,
                 "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state()}}
 
     def resume(self, path: str | Path) -> None:
@@ -110,6 +110,7 @@ class Trainer:
             self.opt.load_state_dict(ckpt["optimizer"])
             self.sched.load_state_dict(ckpt["scheduler"])
         self.epoch, self.best = int(ckpt["epoch"]), dict(ckpt["best"])
+        self.history = list(ckpt.get("history", []))
         torch.set_rng_state(ckpt["rng"]["torch"])
         self.generator.set_state(ckpt["rng"]["generator"])
 
@@ -120,19 +121,23 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.yaml").write_text(yaml.safe_dump(self.cfg, sort_keys=False))
         log = self.out / "log.csv"
-        if self.epoch == 0 or not log.exists():
-            with log.open("w", newline="") as fh:
-                csv.writer(fh).writerow(self.log_fields)
+        self._write_log(log)  # on resume: exactly the epochs the checkpoint holds
         bs = int(t["batch_size"])
         val_loader = _loader(self.val_set, bs, False)
         while self.epoch < int(t["epochs"]):
-            row = self._epoch(_loader(self.train_set, bs, True, self.generator), val_loader)
-            with log.open("a", newline="") as fh:
-                csv.writer(fh).writerow([row[k] for k in self.log_fields])
+            self.history.append(self._epoch(_loader(self.train_set, bs, True, self.generator), val_loader))
             save_checkpoint(self.out / "last.pt", self.state())
+            with log.open("a", newline="") as fh:
+                csv.writer(fh).writerow([self.history[-1][k] for k in self.log_fields])
             if stop_after is not None and self.epoch >= stop_after:
                 return {}
         return self.finish()
+
+    def _write_log(self, log: Path) -> None:
+        with log.open("w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(self.log_fields)
+            writer.writerows([row[k] for k in self.log_fields] for row in self.history)
 
     def _memorize(self, train_loader) -> None:
         """Fill a training-free model's feature memory with the training set (no augmentation)."""
