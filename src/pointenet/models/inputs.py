@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from ..ops._checks import check_points
+
 FEATURES = {"xyz": 3, "normal": 3, "height": 1}
 
 
@@ -37,14 +39,7 @@ def input_features(points: torch.Tensor, features: list[str], gravity_axis: int 
 
 def check_input(points: torch.Tensor, min_points: int) -> None:
     """Clear errors for wrong shapes, non-finite values and too few points."""
-    if not isinstance(points, torch.Tensor) or points.dim() != 3 or points.shape[-1] < 3:
-        shape = list(points.shape) if isinstance(points, torch.Tensor) else type(points).__name__
-        raise ValueError(f"points must be a [B, N, 3+] float tensor, got {shape}")
-    if not points.is_floating_point():
-        raise ValueError(f"points must be floating point, got {points.dtype}")
-    if not torch.isfinite(points).all():
-        bad = int((~torch.isfinite(points)).any(-1).sum())
-        raise ValueError(f"points hold {bad} point(s) with NaN or infinite values")
+    check_points(points, "points", 3, at_least=True)
     if points.shape[1] < min_points:
         raise ValueError(f"too few points: the model needs at least {min_points} per cloud, "
                          f"got {points.shape[1]}")

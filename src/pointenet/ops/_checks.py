@@ -5,14 +5,16 @@ from __future__ import annotations
 import torch
 
 
-def check_points(xyz: torch.Tensor, name: str = "xyz", dims: int = 3) -> None:
-    """Raise ``ValueError`` unless ``xyz`` is a floating ``[B, N, dims]`` tensor of finite values."""
+def check_points(xyz: torch.Tensor, name: str = "xyz", dims: int = 3, at_least: bool = False) -> None:
+    """Raise ``ValueError`` unless ``xyz`` is a floating ``[B, N, dims]`` tensor (``[B, N, dims+]``
+    with ``at_least``) of finite values."""
+    want = f"[B, N, {dims}{'+' if at_least else ''}]"
     if not isinstance(xyz, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor, got {type(xyz).__name__}")
-    if xyz.dim() != 3 or xyz.shape[-1] != dims:
-        raise ValueError(f"{name} must have shape [B, N, {dims}], got {list(xyz.shape)}")
+        raise ValueError(f"{name} must be a {want} torch.Tensor, got {type(xyz).__name__}")
+    if xyz.dim() != 3 or (xyz.shape[-1] < dims if at_least else xyz.shape[-1] != dims):
+        raise ValueError(f"{name} must have shape {want}, got {list(xyz.shape)}")
     if not xyz.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point tensor, got {xyz.dtype}")
+        raise ValueError(f"{name} must be floating point, got {xyz.dtype}")
     if not torch.isfinite(xyz).all():
         bad = int((~torch.isfinite(xyz)).any(-1).sum())
         raise ValueError(f"{name} holds {bad} point(s) with NaN or infinite coordinates")
