@@ -92,3 +92,16 @@ def test_short_training_beats_chance(tmp_path):
                  "train.lr=0.003", "train.weight_decay=0.01", "train.min_lr=0.0001"]
     metrics = Trainer(load_config(overrides=overrides), tmp_path, progress=False).fit()
     assert metrics["test_oa"] > 0.35  # 12 classes: chance is 0.083
+
+
+def test_slim_checkpoint_predicts_the_same_and_drops_paths(tiny_run, tmp_path):
+    from pointenet.engine.checkpoint import slim_checkpoint
+
+    ckpt = load_checkpoint(tiny_run / "best.pt")
+    ckpt["config"]["data"]["spec"] = "folder:/some/private/path"
+    save_checkpoint(tmp_path / "full.pt", {k: v for k, v in ckpt.items() if k not in ("format", "version", "git")})
+    slim = load_checkpoint(slim_checkpoint(tmp_path / "full.pt", tmp_path / "slim.pt"))
+    assert "optimizer" not in slim and "rng" not in slim and slim["config"]["data"]["spec"] == "folder"
+    x = torch.rand(2, 128, 3)
+    with torch.no_grad():
+        assert torch.equal(model_from_checkpoint(slim)(x), model_from_checkpoint(ckpt)(x))

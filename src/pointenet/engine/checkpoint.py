@@ -73,6 +73,20 @@ def model_from_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint")
     return model.eval()
 
 
+def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
+    """Copy of a checkpoint for shipping: weights, config, labels and best metrics only (no
+    optimiser, scheduler or RNG state), with the data root removed from the config so that no
+    machine-specific path travels with it (``eval`` then needs ``--data``)."""
+    ckpt = load_checkpoint(src)
+    keep = {k: ckpt[k] for k in ("task", "model_config", "config", "model", "classes", "categories",
+                                  "parts_of_category", "best", "epoch", "history") if k in ckpt}
+    cfg = dict(keep["config"], data=dict(keep["config"].get("data", {})))
+    cfg["data"]["spec"] = str(cfg["data"].get("spec", "")).partition(":")[0]
+    keep["config"] = cfg
+    save_checkpoint(dst, keep)
+    return Path(dst)
+
+
 def shipped_models() -> list[str]:
     """Names of the checkpoints shipped in the package (``pointenet/weights/*.pt``)."""
     from importlib import resources
