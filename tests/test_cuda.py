@@ -1,0 +1,40 @@
+"""The CUDA path: every op and both models on CUDA tensors give the CPU results (skipped without CUDA)."""
+
+import pytest
+import torch
+
+from pointenet.models import create_model
+from pointenet.ops import farthest_point_sample, gather, knn, normal_curvature, pose, three_nn_interpolate
+
+pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+
+def test_ops_on_cuda_match_cpu():
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.rand(2, 500, 3, generator=g)
+    cu = xyz.cuda()
+    assert torch.equal(farthest_point_sample(cu, 64).cpu(), farthest_point_sample(xyz, 64, backend="torch"))
+    d, i = knn(cu, cu, 8)
+    d0, i0 = knn(xyz, xyz, 8)
+    assert torch.allclose(d.cpu(), d0, atol=1e-5)
+    assert torch.equal(gather(cu, i).cpu(), gather(xyz, i0))
+    n, c = normal_curvature(gather(cu, i))
+    n0, c0 = normal_curvature(gather(xyz, i0))
+    assert torch.allclose(c.cpu(), c0, atol=1e-5) and torch.allclose(n.cpu().abs(), n0.abs(), atol=1e-4)
+    assert torch.allclose(pose(cu, 12).cpu(), pose(xyz, 12), atol=1e-5)
+    f = torch.rand(2, 500, 4, generator=g)
+    assert torch.allclose(three_nn_interpolate(cu, cu[:, :100], f[:, :100].cuda()).cpu(),
+                          three_nn_interpolate(xyz, xyz[:, :100], f[:, :100]), atol=1e-5)
+
+
+@pytest.mark.parametrize("preset", ["modelnet40", "shapenetpart"])
+def test_models_on_cuda_match_cpu(preset):
+    torch.manual_seed(0)
+    model = create_model(preset=preset).eval()
+    n = model.num_points
+    x = torch.rand(2, n, 6 if preset == "shapenetpart" else 3)
+    args = (x, torch.tensor([0, 3])) if preset == "shapenetpart" else (x,)
+    with torch.no_grad():
+        ref = model(*args)
+        out = model.cuda()(*[a.cuda() for a in args]).cpu()
+    assert ((out - ref).abs().max() / ref.abs().max()) < 1e-4
