@@ -153,7 +153,7 @@ class RefCls(nn.Module):
         super().__init__()
         self.features_kind = fast.input_features
         self.mge = RefMGE(fast.encoder)
-        layers, d = [], fast.encoder.dims[-1]
+        layers = []
         for m in fast.head:
             if isinstance(m, nn.Linear):
                 layers.append(nn.Linear(m.in_features, m.out_features))

@@ -24,7 +24,8 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
-def _load(path: str, model) -> "torch.Tensor":  # noqa: F821
+def _load(path: str, model):
+    """``[1, num_points, C]`` float tensor of the file, normalised and resampled for ``model``."""
     import torch
 
     from ..data.io import read_points
