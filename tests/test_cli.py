@@ -176,3 +176,39 @@ def test_export_matches_eager_with_another_batch_size(capsys, tiny_run, tmp_path
         else:
             got = torch.jit.load(str(out))(x).numpy()
     assert np.abs(got - eager).max() <= 1e-4 * max(1.0, np.abs(eager).max())
+
+
+def _shipped_or_skip():
+    from pointenet.engine.checkpoint import shipped_models
+
+    if "modelnet10" not in shipped_models():
+        pytest.skip("no shipped modelnet10 weights in this checkout")
+
+
+def test_shipped_modelnet10_predicts_out_of_the_box(capsys, tmp_path):
+    _shipped_or_skip()
+    from pointenet.data.synthetic import make_sample
+
+    pts, _ = make_sample(0, "test", 600)
+    np.save(tmp_path / "x.npy", pts)
+    code, text, err = run(capsys, "predict", "--model", "modelnet10", str(tmp_path / "x.npy"), "--json")
+    line = json.loads(text)
+    assert code == 0, err
+    assert line["label"] in ["bathtub", "bed", "chair", "desk", "dresser", "monitor", "night_stand", "sofa",
+                             "table", "toilet"]
+
+
+def test_shipped_modelnet10_evaluates_a_modelnet10_tree(capsys, tmp_path, modelnet10):
+    _shipped_or_skip()
+    import shutil
+
+    for cls in sorted(p.name for p in modelnet10.iterdir() if p.is_dir()):
+        (tmp_path / cls / "test").mkdir(parents=True)
+        for f in sorted((modelnet10 / cls / "train").glob("*.pcd"))[-3:]:
+            shutil.copy(f, tmp_path / cls / "test" / f.name)
+    code, text, err = run(capsys, "eval", "--model", "modelnet10", "--data", f"folder:{tmp_path}", "--split", "test",
+                          "--json")
+    res = json.loads(text)
+    assert code == 0, err
+    assert res["samples"] == 30 and {"oa", "macc"} <= set(res)
+    assert res["oa"] > 0.5  # ten classes: chance is 0.1
