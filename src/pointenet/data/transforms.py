@@ -57,3 +57,19 @@ def shuffle_points(points: torch.Tensor, generator: torch.Generator | None = Non
     perm = torch.rand(points.shape[:2], generator=generator).argsort(1).to(points.device)
     return tuple(torch.gather(t, 1, perm.view(*perm.shape, *[1] * (t.dim() - 2)).expand_as(t))
                  for t in (points, *others))
+
+
+def augment(points: torch.Tensor, train_cfg: dict, generator: torch.Generator | None = None,
+            *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The training augmentations listed in ``train_cfg['augment']``, in order: ``scale_translate``
+    (xyz of ``points [B, N, C]``) and ``shuffle`` (the same point permutation applied to every
+    tensor in ``others``, e.g. per-point labels ``[B, N]``). Returns ``(points, *others)``."""
+    for name in train_cfg.get("augment", []):
+        if name == "scale_translate":
+            points = scale_translate(points, generator, tuple(train_cfg.get("scale_range", (2 / 3, 3 / 2))),
+                                     float(train_cfg.get("translate_range", 0.2)))
+        elif name == "shuffle":
+            points, *others = shuffle_points(points, generator, *others)
+        else:
+            raise ValueError(f"unknown augmentation {name!r}; choose from scale_translate, shuffle")
+    return (points, *others)

@@ -7,7 +7,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..data.transforms import scale_translate, shuffle_points
+from ..data.transforms import augment, scale_translate
 from ..metrics import confusion_matrix, mean_class_accuracy, overall_accuracy
 
 PRIMARY = "oa"
@@ -34,23 +34,10 @@ def smoothed_cross_entropy(logits: torch.Tensor, target: torch.Tensor, eps: floa
     return -(soft * logits.log_softmax(-1)).sum(-1).mean()
 
 
-def augment(points: torch.Tensor, train_cfg: dict[str, Any], generator: torch.Generator) -> torch.Tensor:
-    """The training augmentations listed in ``train_cfg['augment']`` (``scale_translate``, ``shuffle``)."""
-    for name in train_cfg.get("augment", []):
-        if name == "scale_translate":
-            points = scale_translate(points, generator, tuple(train_cfg.get("scale_range", (2 / 3, 3 / 2))),
-                                     float(train_cfg.get("translate_range", 0.2)))
-        elif name == "shuffle":
-            (points,) = shuffle_points(points, generator)
-        else:
-            raise ValueError(f"unknown augmentation {name!r}; choose from scale_translate, shuffle")
-    return points
-
-
 def training_loss(model: nn.Module, batch: dict, train_cfg: dict[str, Any],
                   generator: torch.Generator) -> tuple[torch.Tensor, int, int]:
     """Loss of one training batch, with the number of correct predictions and the batch size."""
-    points = augment(batch["points"], train_cfg, generator)
+    (points,) = augment(batch["points"], train_cfg, generator)
     logits = model(points)
     loss = smoothed_cross_entropy(logits, batch["label"], float(train_cfg.get("label_smoothing", 0.2)))
     return loss, int((logits.argmax(-1) == batch["label"]).sum()), len(batch["label"])

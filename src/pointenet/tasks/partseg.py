@@ -7,7 +7,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..data.transforms import scale_translate, shuffle_points
+from ..data.transforms import augment
 from ..metrics.segmentation import IoUAccumulator, restrict_to_category
 
 PRIMARY = "inst_miou"
@@ -24,23 +24,10 @@ def dataset_info(dataset) -> dict[str, Any]:
     return {"categories": list(dataset.categories), "parts_of_category": [list(p) for p in dataset.parts_of_category]}
 
 
-def augment(batch: dict, train_cfg: dict[str, Any], generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    points, seg = batch["points"], batch["seg"]
-    for name in train_cfg.get("augment", []):
-        if name == "scale_translate":
-            points = scale_translate(points, generator, tuple(train_cfg.get("scale_range", (2 / 3, 3 / 2))),
-                                     float(train_cfg.get("translate_range", 0.2)))
-        elif name == "shuffle":
-            points, seg = shuffle_points(points, generator, seg)
-        else:
-            raise ValueError(f"unknown augmentation {name!r}; choose from scale_translate, shuffle")
-    return points, seg
-
-
 def training_loss(model: nn.Module, batch: dict, train_cfg: dict[str, Any],
                   generator: torch.Generator) -> tuple[torch.Tensor, int, int]:
     """Cross-entropy over all points of a batch, with the number of correct points and points."""
-    points, seg = augment(batch, train_cfg, generator)
+    points, seg = augment(batch["points"], train_cfg, generator, batch["seg"])
     logits = model(points, batch["category"])  # [B, N, P]
     loss = nn.functional.cross_entropy(logits.flatten(0, 1), seg.flatten(),
                                        label_smoothing=float(train_cfg.get("label_smoothing", 0.0)))
