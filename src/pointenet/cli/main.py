@@ -7,9 +7,9 @@ import sys
 
 from .. import __version__
 from . import eval as eval_cmd
-from . import bench, export, info, predict, train
+from . import bench, detect, export, info, predict, train
 
-COMMANDS = (train, eval_cmd, predict, info, bench, export)
+COMMANDS = (train, eval_cmd, predict, info, bench, export, detect)
 
 
 def build_parser() -> argparse.ArgumentParser:
