@@ -125,11 +125,12 @@ def difficulty(ann: Dict[str, np.ndarray]) -> np.ndarray:
 
     An object is *easy* when its 2D box is >= 40 px tall, it is fully visible (occlusion 0) and
     truncated <= 0.15; *moderate*: >= 25 px, occlusion <= 1, truncation <= 0.30; *hard*: >= 25 px,
-    occlusion <= 2, truncation <= 0.50.  The value returned is the easiest level the object meets.
+    occlusion <= 2, truncation <= 0.50.  The value returned is the easiest level the object meets; DontCare regions get -1.
     """
     height = ann["bbox"][:, 3] - ann["bbox"][:, 1]
     out = np.full(len(height), -1, dtype=np.int64)
     for level, (min_h, max_occ, max_trunc) in reversed(list(enumerate(DIFFICULTIES.values()))):
         ok = (height >= min_h) & (ann["occluded"] <= max_occ) & (ann["truncated"] <= max_trunc)
         out[ok] = level
+    out[ann["name"] == "DontCare"] = -1
     return out
