@@ -34,6 +34,8 @@ def run(args) -> int:
     if args.resume is not None:
         trainer.resume(args.resume or out / "last.pt")
     metrics = trainer.fit()
+    if not trainer.dist.is_main:  # torchrun: rank 0 reports
+        return 0
     if args.json:
         print(json.dumps(metrics))
     else:

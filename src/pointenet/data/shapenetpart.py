@@ -145,7 +145,7 @@ class ShapeNetPart(Dataset):
     (``(path, category)`` per shape, in split-file order).
     """
 
-    def __init__(self, root, split: str = "train", num_points: int = 2048, seed: int = 0,
+    def __init__(self, root: str | Path, split: str = "train", num_points: int = 2048, seed: int = 0,
                  normalize: bool = True):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; expected one of {sorted(SPLITS)}")

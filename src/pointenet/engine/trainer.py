@@ -19,7 +19,10 @@ from tqdm import tqdm
 from ..data.spec import build_dataset
 from ..models import create_model
 from ..tasks import task_for
+from ..nn.layers import sync_batchnorm
 from .checkpoint import load_checkpoint, save_checkpoint
+from .distributed import (all_reduce_sum, barrier, broadcast_from_main, init_distributed,
+                          shard_rows)
 
 
 def seed_everything(seed: int) -> torch.Generator:
@@ -51,6 +54,19 @@ def make_scheduler(opt: torch.optim.Optimizer, cfg: dict[str, Any]):
     raise ValueError(f"unknown scheduler {name!r}; choose cosine or step")
 
 
+def select_device(name: str = "auto") -> torch.device:
+    """``train.device``: ``auto`` (CUDA when available), ``cpu``, ``cuda`` or ``cuda:N``."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"train.device={name!r} but CUDA is not available; use train.device=cpu")
+    return device
+
+
+AMP_DTYPES = {"off": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
 def _loader(ds, batch_size: int, shuffle: bool, generator=None) -> DataLoader:
     return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=shuffle, generator=generator)
 
@@ -68,19 +84,29 @@ def build_split(cfg: dict[str, Any], split: str, spec: str | None = None):
 
 class Trainer:
     """Trains a model as the config says (the task follows from the model: classification or part
-    segmentation) and writes ``out/{config.yaml, last.pt, best.pt, log.csv, metrics.json}``."""
+    segmentation) and writes ``out/{config.yaml, last.pt, best.pt, log.csv, metrics.json}``.
+
+    Under ``torchrun`` it trains data-parallel (see :mod:`pointenet.engine.distributed`); on CUDA
+    ``train.amp: bf16 | fp16`` turns on mixed precision (ignored on CPU).
+    """
 
     def __init__(self, cfg: dict[str, Any], out: str | Path, progress: bool = True):
-        self.cfg, self.out, self.progress = cfg, Path(out), progress
+        self.cfg, self.out = cfg, Path(out)
         t, d = cfg.setdefault("train", {}), cfg.setdefault("data", {})
         t.setdefault("seed", 0)
+        self.device = select_device(str(t.get("device", "auto")))
+        self.dist = init_distributed(self.device)
+        if self.device.type == "cuda" and self.dist.enabled:
+            self.device = torch.device("cuda", self.dist.local_rank)
+            torch.cuda.set_device(self.device)
+        self.progress = progress and self.dist.is_main
         self.task_name, self.task = task_for(cfg["model"]["name"])
         self.generator = seed_everything(int(t["seed"]))
         self.train_set, self.val_set = build_split(cfg, "train"), build_split(cfg, "val")
         spec = dict(cfg["model"], **self.task.model_args(self.train_set))
         spec["num_points"] = int(d.get("num_points", spec.get("num_points", 1024)))
         cfg["model"] = spec
-        self.model = create_model(**spec)
+        self.model = create_model(**spec).to(self.device)
         self.training_free = not any(p.requires_grad for p in self.model.parameters())
         self.opt = self.sched = None
         if self.training_free:  # Point-NN: one pass over the training set fills its memory
@@ -88,10 +114,27 @@ class Trainer:
         else:
             self.opt = make_optimizer(self.model.parameters(), t)
             self.sched = make_scheduler(self.opt, t)
+        self.rows = shard_rows(int(t["batch_size"]), self.dist) if self.dist.enabled else slice(None)
+        self.net = self._parallel(bool(t.get("sync_bn", True)))
+        amp = str(t.get("amp", "off"))
+        if amp not in AMP_DTYPES:
+            raise ValueError(f"train.amp={amp!r}; choose off, bf16 or fp16")
+        self.amp = AMP_DTYPES[amp] if self.device.type == "cuda" else None
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp is torch.float16)
         self.key = f"val_{self.task.PRIMARY}"
         self.log_fields = (["epoch", "lr", "train_loss", "train_acc"]
                            + [f"val_{m}" for m in self.task.LOG_METRICS] + ["seconds"])
         self.epoch, self.best, self.history = 0, {self.key: -1.0, "epoch": 0}, []
+
+    def _parallel(self, sync_bn: bool) -> torch.nn.Module:
+        """The module the training step calls: ``self.model``, or its DDP wrapper under torchrun."""
+        if not self.dist.enabled or self.training_free:
+            return self.model
+        sync_batchnorm(self.model, sync_bn)
+        ids = [self.device.index] if self.device.type == "cuda" else None
+        # The presets allocate surface branches they never use (keep_unused, as released).
+        unused = bool(self.cfg["train"].get("find_unused_parameters", self.cfg["model"].get("keep_unused", False)))
+        return torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids, find_unused_parameters=unused)
 
     def state(self) -> dict[str, Any]:
         return {"task": self.task_name, "model_config": self.cfg["model"], "config": self.cfg,
@@ -117,21 +160,24 @@ class Trainer:
     def fit(self, stop_after: int | None = None) -> dict[str, Any]:
         """Train to ``train.epochs`` (or stop early after epoch ``stop_after``, leaving a resumable
         ``last.pt``), then evaluate ``best.pt``."""
-        t = self.cfg["train"]
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.yaml").write_text(yaml.safe_dump(self.cfg, sort_keys=False))
+        t, main = self.cfg["train"], self.dist.is_main
         log = self.out / "log.csv"
-        self._write_log(log)  # on resume: exactly the epochs the checkpoint holds
+        if main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "config.yaml").write_text(yaml.safe_dump(self.cfg, sort_keys=False))
+            self._write_log(log)  # on resume: exactly the epochs the checkpoint holds
         bs = int(t["batch_size"])
         val_loader = _loader(self.val_set, bs, False)
         while self.epoch < int(t["epochs"]):
             self.history.append(self._epoch(_loader(self.train_set, bs, True, self.generator), val_loader))
-            save_checkpoint(self.out / "last.pt", self.state())
-            with log.open("a", newline="") as fh:
-                csv.writer(fh).writerow([self.history[-1][k] for k in self.log_fields])
+            if main:
+                save_checkpoint(self.out / "last.pt", self.state())
+                with log.open("a", newline="") as fh:
+                    csv.writer(fh).writerow([self.history[-1][k] for k in self.log_fields])
+            barrier(self.dist)
             if stop_after is not None and self.epoch >= stop_after:
                 return {}
-        return self.finish()
+        return broadcast_from_main(self.finish() if main else None, self.dist)
 
     def _write_log(self, log: Path) -> None:
         with log.open("w", newline="") as fh:
@@ -144,9 +190,9 @@ class Trainer:
         feats, labels = [], []
         with torch.no_grad():
             for batch in tqdm(train_loader, desc="memory", disable=not self.progress, leave=False):
-                feats.append(self.model.encode(batch["points"]))
+                feats.append(self.model.encode(batch["points"].to(self.device)).cpu())
                 labels.append(batch["label"])
-        self.model.memorize(torch.cat(feats), torch.cat(labels))
+        self.model.memorize(torch.cat(feats).to(self.device), torch.cat(labels).to(self.device))
 
     def _epoch(self, train_loader, val_loader) -> dict[str, Any]:
         t, start = self.cfg["train"], time.time()
@@ -160,25 +206,39 @@ class Trainer:
         bar = tqdm(train_loader, desc=f"epoch {self.epoch + 1}/{t['epochs']}", disable=not self.progress,
                    leave=False)
         for batch in bar:
-            loss, ok, n = self.task.training_loss(self.model, batch, t, self.generator)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite loss at epoch {self.epoch + 1}; the last good "
-                                         f"checkpoint is {self.out / 'last.pt'}")
+            with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
+                loss, ok, n = self.task.training_loss(self.net, batch, t, self.generator, self.rows)
+            self._check_finite(loss)
             self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            self.opt.step()
+            self.scaler.scale(loss).backward()
+            self.scaler.step(self.opt)
+            self.scaler.update()
             total, correct, seen = total + float(loss.detach()) * n, correct + ok, seen + n
             bar.set_postfix(loss=f"{total / seen:.3f}", acc=f"{correct / seen:.3f}")
         self.sched.step()
         self.epoch += 1
-        return self._after_epoch(val_loader, lr, total, correct, seen, start)
+        total, correct, seen = all_reduce_sum([total, correct, seen], self.dist)
+        return self._after_epoch(val_loader, lr, total, int(correct), int(seen), start)
+
+    def _check_finite(self, loss: torch.Tensor) -> None:
+        """Stop (on every rank at once) when a loss is NaN or infinite."""
+        bad = float(not torch.isfinite(loss.detach()))
+        if self.dist.enabled:
+            bad = all_reduce_sum([bad], self.dist)[0]
+        if bad:
+            raise FloatingPointError(f"non-finite loss at epoch {self.epoch + 1}; the last good "
+                                     f"checkpoint is {self.out / 'last.pt'}")
 
     def _after_epoch(self, val_loader, lr, total, correct, seen, start) -> dict[str, Any]:
-        val = self.task.evaluate(self.model, val_loader, self.val_set, **self._eval_options())
-        vals = {f"val_{m}": val[m] for m in self.task.LOG_METRICS}
+        vals = None
+        if self.dist.is_main:  # every rank holds the same weights: validate once
+            val = self.task.evaluate(self.model, val_loader, self.val_set, **self._eval_options())
+            vals = {f"val_{m}": val[m] for m in self.task.LOG_METRICS}
+        vals = broadcast_from_main(vals, self.dist)
         if vals[self.key] > self.best[self.key]:
             self.best = dict(vals, epoch=self.epoch)
-            save_checkpoint(self.out / "best.pt", self.state())
+            if self.dist.is_main:
+                save_checkpoint(self.out / "best.pt", self.state())
         row = {"epoch": self.epoch, "lr": lr, "train_loss": total / max(seen, 1),
                "train_acc": correct / max(seen, 1), **vals, "seconds": round(time.time() - start, 2)}
         if self.progress:
@@ -198,7 +258,7 @@ class Trainer:
         """Evaluate ``best.pt`` on the test split (when the data set has one) and write metrics.json."""
         from .checkpoint import model_from_checkpoint
 
-        best = model_from_checkpoint(load_checkpoint(self.out / "best.pt"), self.out / "best.pt")
+        best = model_from_checkpoint(load_checkpoint(self.out / "best.pt"), self.out / "best.pt").to(self.device)
         metrics = {"task": self.task_name, "best_epoch": self.best["epoch"], "epochs": self.epoch,
                    **{k: v for k, v in self.best.items() if k != "epoch"},
                    "params": sum(p.numel() for p in best.parameters() if p.requires_grad)}

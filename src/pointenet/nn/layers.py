@@ -9,6 +9,7 @@ are several times faster than ``var_mean`` or ``native_batch_norm`` on channels-
 from __future__ import annotations
 
 import torch
+import torch.distributed as dist
 from torch import nn
 
 
@@ -29,59 +30,85 @@ class _TrainBatchNormAct(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x, weight, bias, eps, relu):
-        M, step = x.shape[0], _row_chunks(x).step
-        mean = x.sum(0) / M
+    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
+    def forward(ctx, x, weight, bias, eps, relu, sync):
+        step = _row_chunks(x).step
+        M, total = x.shape[0], x.sum(0)
+        if sync:  # SyncBatchNorm: statistics over the rows of every rank
+            total = torch.cat([total, total.new_tensor([M])])
+            dist.all_reduce(total)
+            total, M = total[:-1], float(total[-1])
+        mean = total / M
         sumsq = torch.zeros_like(mean)
-        for s in range(0, M, step):  # two-pass variance: no cancellation when |mean| >> std
+        for s in range(0, x.shape[0], step):  # two-pass variance: no cancellation when |mean| >> std
             blk = x[s:s + step] - mean
             sumsq += (blk * blk).sum(0)
+        if sync:
+            dist.all_reduce(sumsq)
         var = sumsq / M
         invstd = torch.rsqrt(var + eps)
         scale = weight * invstd
         shift = bias - mean * scale
         y = torch.empty_like(x)
-        for s in range(0, M, step):
+        for s in range(0, x.shape[0], step):
             out = torch.addcmul(shift, x[s:s + step], scale, out=y[s:s + step])
             if relu:
                 out.relu_()
         ctx.save_for_backward(x, y, mean, invstd, weight)
-        ctx.relu = relu
-        return y, mean, var
+        ctx.relu, ctx.sync, ctx.M = relu, sync, M
+        return y, mean, var, M
 
     @staticmethod
-    def backward(ctx, grad, _grad_mean, _grad_var):
+    @torch.amp.custom_bwd(device_type="cuda")
+    def backward(ctx, grad, _grad_mean, _grad_var, _grad_m=None):
         x, y, mean, invstd, weight = ctx.saved_tensors
-        M, step = x.shape[0], _row_chunks(x).step
+        M, step = ctx.M, _row_chunks(x).step
         if ctx.relu:
             grad = grad * (y > 0)
         gsum = grad.sum(0)
         gx = torch.zeros_like(mean)
-        for s in range(0, M, step):
+        for s in range(0, x.shape[0], step):
             gx += (grad[s:s + step] * x[s:s + step]).sum(0)
-        dweight = (gx - mean * gsum) * invstd
+        dweight, dbias = (gx - mean * gsum) * invstd, gsum  # this rank's share; DDP averages them
+        if ctx.sync:  # the input gradient sees every rank's rows through the statistics
+            sums = torch.cat([gsum, gx])
+            dist.all_reduce(sums)
+            gsum, gx = sums.split(len(gsum))
         a = weight * invstd
-        b = -a * invstd * dweight / M
+        b = -a * invstd * ((gx - mean * gsum) * invstd) / M
         c = -a * gsum / M - b * mean
         dx = torch.empty_like(x)
-        for s in range(0, M, step):
+        for s in range(0, x.shape[0], step):
             torch.addcmul(c, grad[s:s + step], a, out=dx[s:s + step]).addcmul_(x[s:s + step], b)
-        return dx, dweight, gsum, None, None
+        return dx, dweight, dbias, None, None, None
 
 
 def batch_norm_rows(x: torch.Tensor, bn: nn.BatchNorm1d, relu: bool = False) -> torch.Tensor:
     """``bn`` (then ReLU if ``relu``) applied to ``x [M, C]``, statistics over the rows, updating
-    running statistics in training mode exactly as ``nn.BatchNorm1d`` does. Returns ``[M, C]``."""
-    if not (bn.training and torch.is_grad_enabled()) or x.shape[0] < 2:
+    running statistics in training mode exactly as ``nn.BatchNorm1d`` does. Returns ``[M, C]``.
+
+    With ``bn`` marked by :func:`sync_batchnorm` and ``torch.distributed`` initialised, the
+    statistics (and their gradients) are taken over the rows of every rank (SyncBatchNorm).
+    """
+    sync = getattr(bn, "_pointenet_sync", False) and dist.is_available() and dist.is_initialized()
+    if not (bn.training and torch.is_grad_enabled()) or (x.shape[0] < 2 and not sync):
         y = bn(x)
         return y.relu_() if relu else y
-    y, mean, var = _TrainBatchNormAct.apply(x, bn.weight, bn.bias, bn.eps, relu)
+    y, mean, var, M = _TrainBatchNormAct.apply(x, bn.weight, bn.bias, bn.eps, relu, sync)
     with torch.no_grad():
-        M = x.shape[0]
         bn.running_mean.lerp_(mean, bn.momentum)
         bn.running_var.lerp_(var * (M / (M - 1)), bn.momentum)
         bn.num_batches_tracked += 1
     return y
+
+
+def sync_batchnorm(model: nn.Module, enabled: bool = True) -> nn.Module:
+    """Mark (or unmark) every batch norm of ``model`` to use statistics over all ranks in
+    distributed training (the fused training path of :func:`batch_norm_rows`). Returns ``model``."""
+    for m in model.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m._pointenet_sync = enabled
+    return model
 
 
 def folded(linear: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:

@@ -9,6 +9,7 @@ from torch import nn
 
 from ..data.transforms import augment, scale_translate
 from ..metrics import confusion_matrix, mean_class_accuracy, overall_accuracy
+from .common import to_model_device
 
 PRIMARY = "oa"
 LOG_METRICS = ("oa", "macc")
@@ -34,13 +35,18 @@ def smoothed_cross_entropy(logits: torch.Tensor, target: torch.Tensor, eps: floa
     return -(soft * logits.log_softmax(-1)).sum(-1).mean()
 
 
-def training_loss(model: nn.Module, batch: dict, train_cfg: dict[str, Any],
-                  generator: torch.Generator) -> tuple[torch.Tensor, int, int]:
-    """Loss of one training batch, with the number of correct predictions and the batch size."""
-    (points,) = augment(batch["points"], train_cfg, generator)
+def training_loss(model: nn.Module, batch: dict, train_cfg: dict[str, Any], generator: torch.Generator,
+                  rows: slice = slice(None)) -> tuple[torch.Tensor, int, int]:
+    """Loss of one training batch, with the number of correct predictions and the batch size.
+
+    The whole batch is augmented, then only ``rows`` of it are used (a rank's share of a global
+    batch in distributed training)."""
+    points, label = to_model_device(model, batch["points"], batch["label"])
+    (points,) = augment(points, train_cfg, generator)
+    points, label = points[rows], label[rows]
     logits = model(points)
-    loss = smoothed_cross_entropy(logits, batch["label"], float(train_cfg.get("label_smoothing", 0.2)))
-    return loss, int((logits.argmax(-1) == batch["label"]).sum()), len(batch["label"])
+    loss = smoothed_cross_entropy(logits, label, float(train_cfg.get("label_smoothing", 0.2)))
+    return loss, int((logits.argmax(-1) == label).sum()), len(label)
 
 
 @torch.no_grad()
@@ -64,7 +70,8 @@ def evaluate(model: nn.Module, loader, dataset, voting: int = 0, seed: int = 0,
     g = torch.Generator().manual_seed(seed)
     preds, targets = [], []
     for batch in tqdm(loader, desc="eval", leave=False, disable=not progress):
-        preds.append(predict_logits(model, batch["points"], voting, g).argmax(-1))
+        (points,) = to_model_device(model, batch["points"])
+        preds.append(predict_logits(model, points, voting, g).argmax(-1).cpu())
         targets.append(batch["label"])
     cm = confusion_matrix(torch.cat(preds), torch.cat(targets), dataset.num_classes)
     return {"oa": overall_accuracy(cm), "macc": mean_class_accuracy(cm), "confusion": cm}

@@ -1,0 +1,782 @@
+"""3D and bird's-eye-view (BEV) box operations for LiDAR object detection, in pure PyTorch.
+
+Conventions (fixed; the detection code relies on them):
+
+- A LiDAR-frame 3D box is ``[..., 7]`` = ``(x, y, z, l, w, h, yaw)``: ``(x, y, z)`` the geometric
+  centre, ``l`` the extent along the heading, ``w`` across it, ``h`` vertical, ``yaw`` the
+  counter-clockwise rotation about ``+z`` measured from ``+x`` (the OpenPCDet convention).
+- A BEV box is ``[..., 5]`` = ``(x, y, l, w, yaw)``. Every function that takes BEV boxes also
+  accepts ``[..., 7]`` boxes and uses their columns 0, 1, 3, 4, 6.
+- Corners are listed counter-clockwise seen from above, starting front-right:
+  ``(+l/2, -w/2), (+l/2, +w/2), (-l/2, +w/2), (-l/2, -w/2)`` in the box frame.
+
+Overlaps are computed exactly: the intersection of two rotated rectangles is obtained by
+Sutherland-Hodgman clipping of one by the four edge half-planes of the other, and its area by the
+shoelace formula, in float64, vectorised over all pairs (pairs whose axis-aligned bounds do not
+overlap are skipped; the rest are processed in bounded chunks).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+#: Box pairs clipped at once by default: small blocks stay in cache on CPU, large ones keep a GPU
+#: busy (both bound the float64 temporaries to a few tens of MiB at most).
+CPU_PAIRS = 1 << 13
+CUDA_PAIRS = 1 << 18
+#: Entries of an ``[N, M]`` pair matrix screened (bounds test, NMS rows) at once.
+_MATRIX_BLOCK = 1 << 20
+#: Point-box tests evaluated at once by :func:`points_in_boxes`.
+DEFAULT_POINT_BLOCK = 1 << 20
+#: Size floor applied before taking logarithms in :class:`ResidualCoder`.
+_MIN_SIZE = 1e-5
+
+
+# --------------------------------------------------------------------------------------------
+# validation and small helpers
+# --------------------------------------------------------------------------------------------
+
+def _check_boxes(boxes: torch.Tensor, name: str, dims: tuple[int, ...] = (7,),
+                 ndim: int | None = None) -> None:
+    """Raise ``ValueError`` unless ``boxes`` is a finite floating ``[..., d]`` tensor with ``d`` in
+    ``dims`` and non-negative sizes."""
+    want = "[" + ("N, " if ndim == 2 else "..., ") + "|".join(map(str, dims)) + "]"
+    if not isinstance(boxes, torch.Tensor):
+        raise ValueError(f"{name} must be a {want} torch.Tensor, got {type(boxes).__name__}")
+    if boxes.dim() < 1 or boxes.shape[-1] not in dims or (ndim is not None and boxes.dim() != ndim):
+        raise ValueError(f"{name} must have shape {want}, got {list(boxes.shape)}")
+    if not boxes.is_floating_point():
+        raise ValueError(f"{name} must be floating point, got {boxes.dtype}")
+    if not torch.isfinite(boxes).all():
+        raise ValueError(f"{name} holds NaN or infinite values")
+    sizes = boxes[..., 3:6] if boxes.shape[-1] == 7 else boxes[..., 2:4]
+    if (sizes < 0).any():
+        raise ValueError(f"{name} has negative sizes (l, w, h must be >= 0)")
+
+
+def _bev(boxes: torch.Tensor) -> torch.Tensor:
+    """``[..., 5|7]`` -> ``[..., 5]`` (x, y, l, w, yaw)."""
+    if boxes.shape[-1] == 7:
+        return boxes[..., [0, 1, 3, 4, 6]]
+    return boxes
+
+
+def _result_dtype(*tensors: torch.Tensor) -> torch.dtype:
+    dtype = tensors[0].dtype
+    for t in tensors[1:]:
+        dtype = torch.promote_types(dtype, t.dtype)
+    return dtype
+
+
+def limit_period(angle, offset: float = 0.5, period: float = 2 * math.pi):
+    """Wrap angles into ``[-offset * period, (1 - offset) * period)``.
+
+    Args:
+        angle: tensor of any shape (or a Python float) in radians.
+        offset: ``0.5`` gives ``[-period/2, period/2)``, ``0`` gives ``[0, period)``.
+        period: the period, ``2*pi`` by default.
+
+    Returns:
+        same shape and dtype as ``angle``.
+    """
+    if isinstance(angle, torch.Tensor):
+        return angle - torch.floor(angle / period + offset) * period
+    return angle - math.floor(angle / period + offset) * period
+
+
+def enlarge_boxes(boxes: torch.Tensor, margin) -> torch.Tensor:
+    """Grow every box's sizes by ``margin`` (each face moves out by ``margin / 2``).
+
+    Args:
+        boxes: ``[..., 7]`` 3D boxes or ``[..., 5]`` BEV boxes.
+        margin: a float or a tensor broadcastable to the size columns: ``[3]`` (l, w, h) for 3D
+            boxes, ``[2]`` (l, w) for BEV boxes, or per box ``[..., 3|2]``. Negative margins
+            shrink; sizes are floored at 0.
+
+    Returns:
+        a new tensor shaped like ``boxes``; centres and yaw unchanged.
+    """
+    _check_boxes(boxes, "boxes", (5, 7))
+    cols = slice(3, 6) if boxes.shape[-1] == 7 else slice(2, 4)
+    out = boxes.clone()
+    margin = torch.as_tensor(margin, dtype=boxes.dtype, device=boxes.device)
+    out[..., cols] = (boxes[..., cols] + margin).clamp_min(0.0)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# corners
+# --------------------------------------------------------------------------------------------
+
+_SIGN_L = (0.5, 0.5, -0.5, -0.5)
+_SIGN_W = (-0.5, 0.5, 0.5, -0.5)
+
+
+def bev_corners(boxes: torch.Tensor) -> torch.Tensor:
+    """The four BEV corners of each box, counter-clockwise from the front-right corner.
+
+    Args:
+        boxes: ``[..., 5]`` (x, y, l, w, yaw) or ``[..., 7]`` float boxes.
+
+    Returns:
+        ``[..., 4, 2]`` corner (x, y), same dtype.
+    """
+    x, y, l, w, yaw = _bev(boxes).unbind(-1)
+    sl = boxes.new_tensor(_SIGN_L)
+    sw = boxes.new_tensor(_SIGN_W)
+    dl = l.unsqueeze(-1) * sl
+    dw = w.unsqueeze(-1) * sw
+    c, s = torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)
+    cx = x.unsqueeze(-1) + dl * c - dw * s
+    cy = y.unsqueeze(-1) + dl * s + dw * c
+    return torch.stack([cx, cy], -1)
+
+
+def box_corners(boxes: torch.Tensor) -> torch.Tensor:
+    """The eight corners of each 3D box.
+
+    Corners 0-3 are the bottom face (``z - h/2``) and 4-7 the top face (``z + h/2``), each in the
+    counter-clockwise BEV order of :func:`bev_corners`; corner ``i + 4`` is above corner ``i``.
+
+    Args:
+        boxes: ``[..., 7]`` float boxes.
+
+    Returns:
+        ``[..., 8, 3]`` corner (x, y, z), same dtype.
+    """
+    if boxes.shape[-1] != 7:
+        raise ValueError(f"boxes must have shape [..., 7], got {list(boxes.shape)}")
+    xy = bev_corners(boxes)
+    half = boxes[..., 5:6] / 2
+    z0 = (boxes[..., 2:3] - half).unsqueeze(-1).expand(*xy.shape[:-1], 1)
+    z1 = (boxes[..., 2:3] + half).unsqueeze(-1).expand(*xy.shape[:-1], 1)
+    return torch.cat([torch.cat([xy, z0], -1), torch.cat([xy, z1], -1)], -2)
+
+
+# --------------------------------------------------------------------------------------------
+# points in boxes
+# --------------------------------------------------------------------------------------------
+
+def _points_in_boxes_block(points: torch.Tensor, boxes: torch.Tensor, cos: torch.Tensor,
+                           sin: torch.Tensor, eps: float) -> torch.Tensor:
+    """``points [n, 3]`` float64, ``boxes [M, 7]`` float64 -> bool ``[n, M]``."""
+    rel = points.unsqueeze(1) - boxes[:, :3]                      # [n, M, 3]
+    lx = rel[..., 0] * cos + rel[..., 1] * sin
+    ly = rel[..., 1] * cos - rel[..., 0] * sin
+    half = boxes[:, 3:6] / 2 + eps
+    return (lx.abs() <= half[:, 0]) & (ly.abs() <= half[:, 1]) & (rel[..., 2].abs() <= half[:, 2])
+
+
+def _point_chunks(points: torch.Tensor, boxes: torch.Tensor, eps: float, max_block: int):
+    """Yield ``(start, mask [n, M])`` blocks of the point-in-box matrix."""
+    p = points[:, :3].detach().double()
+    b = boxes.detach().double()
+    cos, sin = torch.cos(b[:, 6]), torch.sin(b[:, 6])
+    chunk = max(1, max_block // max(1, b.shape[0]))
+    for start in range(0, p.shape[0], chunk):
+        yield start, _points_in_boxes_block(p[start:start + chunk], b, cos, sin, eps)
+
+
+def _check_points_boxes(points: torch.Tensor, boxes: torch.Tensor) -> None:
+    if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] < 3:
+        got = list(points.shape) if isinstance(points, torch.Tensor) else type(points).__name__
+        raise ValueError(f"points must be a [N, 3+] tensor, got {got}")
+    if not points.is_floating_point() or not torch.isfinite(points[:, :3]).all():
+        raise ValueError("points must be floating point with finite coordinates")
+    _check_boxes(boxes, "boxes", (7,), ndim=2)
+    if points.device != boxes.device:
+        raise ValueError(f"points on {points.device} but boxes on {boxes.device}")
+
+
+def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor, eps: float = 1e-5,
+                    max_block: int = DEFAULT_POINT_BLOCK) -> torch.Tensor:
+    """Which points lie inside which 3D boxes.
+
+    A point on a face counts as inside: the test is ``|local coordinate| <= size / 2 + eps``
+    along each box axis, computed in float64. Points are processed in chunks so that at most
+    ``max_block`` point-box pairs are held at once.
+
+    Args:
+        points: ``[N, 3+]`` float points (columns beyond the third, e.g. intensity, are ignored).
+        boxes: ``[M, 7]`` float boxes, same device.
+        eps: boundary tolerance in the units of the coordinates (metres).
+        max_block: maximum number of point-box pairs evaluated at once.
+
+    Returns:
+        ``[N, M]`` bool.
+    """
+    _check_points_boxes(points, boxes)
+    out = torch.zeros(points.shape[0], boxes.shape[0], dtype=torch.bool, device=points.device)
+    if out.numel() == 0:
+        return out
+    for start, mask in _point_chunks(points, boxes, eps, max_block):
+        out[start:start + mask.shape[0]] = mask
+    return out
+
+
+def points_in_boxes_index(points: torch.Tensor, boxes: torch.Tensor, eps: float = 1e-5,
+                          max_block: int = DEFAULT_POINT_BLOCK) -> torch.Tensor:
+    """The first box (lowest index) containing each point, or -1.
+
+    Same inside test and chunking as :func:`points_in_boxes`; the ``[N, M]`` matrix is never held
+    whole.
+
+    Args:
+        points: ``[N, 3+]`` float points.
+        boxes: ``[M, 7]`` float boxes, same device.
+
+    Returns:
+        ``[N]`` int64 box indices, ``-1`` for points in no box.
+    """
+    _check_points_boxes(points, boxes)
+    out = torch.full((points.shape[0],), -1, dtype=torch.long, device=points.device)
+    if boxes.shape[0] == 0 or points.shape[0] == 0:
+        return out
+    for start, mask in _point_chunks(points, boxes, eps, max_block):
+        first = mask.to(torch.uint8).argmax(1)           # first maximal index
+        out[start:start + mask.shape[0]] = torch.where(mask.any(1), first, -1)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# exact rotated-rectangle intersection
+# --------------------------------------------------------------------------------------------
+
+def _shoelace(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Signed area of closed polygons with vertex coordinates ``x, y [P, V]`` (repeated vertices
+    allowed) -> ``[P]``."""
+    return 0.5 * (x * y.roll(-1, 1) - x.roll(-1, 1) * y).sum(1)
+
+
+def _compact(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor, size: int):
+    """Keep the valid vertices of ``x, y [P, V]`` in order, padded with the last kept vertex.
+
+    Returns ``x, y [P, size]``. Repeated vertices add zero-length edges, which neither the
+    clipping nor the shoelace formula notice; a polygon with no valid vertex collapses onto one
+    point (area 0).
+    """
+    P, V = valid.shape
+    pos = valid.cumsum(1) - 1
+    dest = torch.where(valid & (pos < size), pos, size)                 # column ``size``: discard
+    src = torch.arange(V, device=x.device).expand(P, V)
+    idx = torch.zeros(P, size + 1, dtype=torch.long, device=x.device).scatter_(1, dest, src)
+    idx = idx[:, :size].cummax(1).values         # unwritten slots (all zero) repeat the last vertex
+    return x.gather(1, idx), y.gather(1, idx)
+
+
+def _clip_area(x: torch.Tensor, y: torch.Tensor, hl: torch.Tensor, hw: torch.Tensor) -> torch.Tensor:
+    """Area of a convex polygon's intersection with the rectangle ``|x| <= hl, |y| <= hw``.
+
+    Sutherland-Hodgman: the polygon is clipped by the four half-planes in turn. A convex polygon
+    clipped by ``k`` half-planes has at most ``V + k`` vertices, so the buffers stay fixed-size.
+
+    Args:
+        x, y: ``[P, 4]`` float64 vertices of counter-clockwise convex quadrilaterals.
+        hl, hw: ``[P, 1]`` float64 half sizes of the rectangles.
+
+    Returns:
+        ``[P]`` float64, >= 0.
+    """
+    for k in range(4):
+        along_x = k % 2 == 0
+        xn, yn = x.roll(-1, 1), y.roll(-1, 1)
+        coord, coord_n, other, other_n = (x, xn, y, yn) if along_x else (y, yn, x, xn)
+        bound = hl if along_x else hw
+        if k < 2:
+            d, d_next = bound - coord, bound - coord_n                     # >= 0 inside
+        else:
+            d, d_next = bound + coord, bound + coord_n
+        inside = d >= 0
+        crosses = inside != (d_next >= 0)
+        t = d / torch.where(crosses, d - d_next, 1.0)                      # in [0, 1] if crosses
+        line = (bound if k < 2 else -bound).expand_as(coord)               # the hit lies on it
+        hit = other + t * (other_n - other)
+        hx, hy = (line, hit) if along_x else (hit, line)
+        cx = torch.stack([x, hx], 2).flatten(1)
+        cy = torch.stack([y, hy], 2).flatten(1)
+        x, y = _compact(cx, cy, torch.stack([inside, crosses], 2).flatten(1), x.shape[1] + 1)
+    return _shoelace(x, y).clamp_min(0.0)
+
+
+_SL = torch.tensor(_SIGN_L, dtype=torch.float64)
+_SW = torch.tensor(_SIGN_W, dtype=torch.float64)
+
+
+def _pair_area(a5: torch.Tensor, b5: torch.Tensor) -> torch.Tensor:
+    """BEV intersection area of row-wise pairs ``a5 [P, 5]``, ``b5 [P, 5]`` float64 -> ``[P]``.
+
+    ``a`` is expressed in ``b``'s frame (centre at the origin, axes along ``b``'s sides), so ``b``
+    becomes an axis-aligned rectangle and large coordinates cost no precision.
+    """
+    dx, dy = a5[:, 0] - b5[:, 0], a5[:, 1] - b5[:, 1]
+    cb, sb = torch.cos(b5[:, 4]), torch.sin(b5[:, 4])
+    cx, cy = (dx * cb + dy * sb).unsqueeze(1), (dy * cb - dx * sb).unsqueeze(1)
+    rel = a5[:, 4] - b5[:, 4]
+    c, s = torch.cos(rel).unsqueeze(1), torch.sin(rel).unsqueeze(1)
+    dl = a5[:, 2:3] * _SL.to(a5.device)
+    dw = a5[:, 3:4] * _SW.to(a5.device)
+    x, y = cx + dl * c - dw * s, cy + dl * s + dw * c
+    area = _clip_area(x, y, b5[:, 2:3] / 2, b5[:, 3:4] / 2)
+    return torch.minimum(area, torch.minimum(a5[:, 2] * a5[:, 3], b5[:, 2] * b5[:, 3]))
+
+
+def _half_extent(b5: torch.Tensor) -> torch.Tensor:
+    """Half sizes ``[..., 2]`` of the axis-aligned bounds of BEV boxes ``[..., 5]``."""
+    c, s = torch.cos(b5[..., 4]).abs(), torch.sin(b5[..., 4]).abs()
+    hl, hw = b5[..., 2] / 2, b5[..., 3] / 2
+    return torch.stack([hl * c + hw * s, hl * s + hw * c], -1)
+
+
+def _inter_matrix(a5: torch.Tensor, b5: torch.Tensor, max_pairs: int | None) -> torch.Tensor:
+    """BEV intersection areas of all pairs, float64 ``[N, M]``; disjoint bounds are skipped."""
+    max_pairs = _pairs(max_pairs, a5.device)
+    N, M = a5.shape[0], b5.shape[0]
+    out = torch.zeros(N, M, dtype=torch.float64, device=a5.device)
+    if N == 0 or M == 0:
+        return out
+    ha, hb = _half_extent(a5), _half_extent(b5)
+    rows = max(1, _MATRIX_BLOCK // M)
+    for r0 in range(0, N, rows):
+        ar, hr = a5[r0:r0 + rows], ha[r0:r0 + rows]
+        near = ((ar[:, None, 0] - b5[None, :, 0]).abs() < hr[:, None, 0] + hb[None, :, 0]) & \
+               ((ar[:, None, 1] - b5[None, :, 1]).abs() < hr[:, None, 1] + hb[None, :, 1])
+        ii, jj = near.nonzero(as_tuple=True)
+        for c0 in range(0, ii.numel(), max_pairs):
+            i, j = ii[c0:c0 + max_pairs], jj[c0:c0 + max_pairs]
+            out[r0 + i, j] = _pair_area(ar[i], b5[j])
+    return out
+
+
+def _inter_aligned(a5: torch.Tensor, b5: torch.Tensor, max_pairs: int | None) -> torch.Tensor:
+    """BEV intersection areas of row-wise pairs, float64 ``[N]``."""
+    max_pairs = _pairs(max_pairs, a5.device)
+    parts = [_pair_area(a5[s:s + max_pairs], b5[s:s + max_pairs])
+             for s in range(0, a5.shape[0], max_pairs)]
+    return torch.cat(parts) if parts else a5.new_zeros(0)
+
+
+def _pairs(max_pairs: int | None, device: torch.device) -> int:
+    if max_pairs is None:
+        return CUDA_PAIRS if device.type == "cuda" else CPU_PAIRS
+    if max_pairs < 1:
+        raise ValueError(f"max_pairs must be >= 1, got {max_pairs}")
+    return int(max_pairs)
+
+
+def _ratio(inter: torch.Tensor, union: torch.Tensor) -> torch.Tensor:
+    """``inter / union`` in [0, 1], 0 where the union is empty (zero-size boxes)."""
+    ok = union > 0
+    return torch.where(ok, inter / torch.where(ok, union, torch.ones_like(union)),
+                       torch.zeros_like(inter)).clamp_(0.0, 1.0)
+
+
+def _prepare_pair(a: torch.Tensor, b: torch.Tensor, dims: tuple[int, ...], aligned: bool):
+    _check_boxes(a, "a", dims, ndim=2)
+    _check_boxes(b, "b", dims, ndim=2)
+    if a.device != b.device:
+        raise ValueError(f"a on {a.device} but b on {b.device}")
+    if aligned and a.shape[0] != b.shape[0]:
+        raise ValueError(f"aligned IoU needs as many rows in a as in b, got {a.shape[0]} and {b.shape[0]}")
+    return a.double(), b.double(), _result_dtype(a, b)
+
+
+# --------------------------------------------------------------------------------------------
+# IoU
+# --------------------------------------------------------------------------------------------
+
+def bev_iou(a: torch.Tensor, b: torch.Tensor, max_pairs: int | None = None) -> torch.Tensor:
+    """Rotated BEV IoU of all pairs, by exact polygon intersection.
+
+    Args:
+        a: ``[N, 5|7]`` float boxes; b: ``[M, 5|7]`` float boxes, same device.
+        max_pairs: overlapping pairs clipped at once (memory bound); default 8192 on CPU
+            (cache friendly), 262144 on CUDA.
+
+    Returns:
+        ``[N, M]`` IoU in ``[0, 1]``, dtype promoted from ``a`` and ``b``. Pairs involving a
+        zero-area box have IoU 0.
+    """
+    a, b, dtype = _prepare_pair(a, b, (5, 7), aligned=False)
+    a5, b5 = _bev(a), _bev(b)
+    inter = _inter_matrix(a5, b5, max_pairs)
+    area_a, area_b = a5[:, 2] * a5[:, 3], b5[:, 2] * b5[:, 3]
+    return _ratio(inter, area_a[:, None] + area_b[None, :] - inter).to(dtype)
+
+
+def bev_iou_aligned(a: torch.Tensor, b: torch.Tensor, max_pairs: int | None = None) -> torch.Tensor:
+    """Rotated BEV IoU of row-wise pairs ``(a[i], b[i])``.
+
+    Args:
+        a, b: ``[N, 5|7]`` float boxes, same device.
+
+    Returns:
+        ``[N]`` IoU, equal to the diagonal of ``bev_iou(a, b)``.
+    """
+    a, b, dtype = _prepare_pair(a, b, (5, 7), aligned=True)
+    a5, b5 = _bev(a), _bev(b)
+    inter = _inter_aligned(a5, b5, max_pairs)
+    return _ratio(inter, a5[:, 2] * a5[:, 3] + b5[:, 2] * b5[:, 3] - inter).to(dtype)
+
+
+def _height_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Vertical overlap of broadcastable ``[..., 7]`` boxes (z is the centre)."""
+    top = torch.minimum(a[..., 2] + a[..., 5] / 2, b[..., 2] + b[..., 5] / 2)
+    bottom = torch.maximum(a[..., 2] - a[..., 5] / 2, b[..., 2] - b[..., 5] / 2)
+    return (top - bottom).clamp_min(0.0)
+
+
+def _volume(boxes: torch.Tensor) -> torch.Tensor:
+    return boxes[..., 3] * boxes[..., 4] * boxes[..., 5]
+
+
+def iou_3d(a: torch.Tensor, b: torch.Tensor, max_pairs: int | None = None) -> torch.Tensor:
+    """3D IoU of all pairs of yaw-rotated boxes: BEV intersection area x vertical overlap.
+
+    Args:
+        a: ``[N, 7]`` float boxes; b: ``[M, 7]`` float boxes, same device.
+
+    Returns:
+        ``[N, M]`` IoU in ``[0, 1]``, dtype promoted from ``a`` and ``b``; 0 for zero-volume boxes.
+    """
+    a, b, dtype = _prepare_pair(a, b, (7,), aligned=False)
+    inter = _inter_matrix(_bev(a), _bev(b), max_pairs) * _height_overlap(a[:, None], b[None])
+    union = _volume(a)[:, None] + _volume(b)[None, :] - inter
+    return _ratio(inter, union).to(dtype)
+
+
+def iou_3d_aligned(a: torch.Tensor, b: torch.Tensor, max_pairs: int | None = None) -> torch.Tensor:
+    """3D IoU of row-wise pairs ``(a[i], b[i])``.
+
+    Args:
+        a, b: ``[N, 7]`` float boxes, same device.
+
+    Returns:
+        ``[N]`` IoU, equal to the diagonal of ``iou_3d(a, b)``.
+    """
+    a, b, dtype = _prepare_pair(a, b, (7,), aligned=True)
+    inter = _inter_aligned(_bev(a), _bev(b), max_pairs) * _height_overlap(a, b)
+    return _ratio(inter, _volume(a) + _volume(b) - inter).to(dtype)
+
+
+# --------------------------------------------------------------------------------------------
+# NMS
+# --------------------------------------------------------------------------------------------
+
+def nms_rotated(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float,
+                max_out: int | None = None, max_pairs: int | None = None) -> torch.Tensor:
+    """Greedy non-maximum suppression by rotated BEV IoU.
+
+    Boxes are visited by descending score (equal scores: lower index first); a box is kept unless
+    its BEV IoU with an already kept box is strictly greater than ``iou_threshold``. The overlap
+    matrix is computed once, in row blocks, and the greedy pass runs over its boolean form.
+
+    Args:
+        boxes: ``[N, 5|7]`` float boxes.
+        scores: ``[N]`` float scores, same device.
+        iou_threshold: suppression threshold.
+        max_out: keep at most this many boxes (``None``: no limit).
+
+    Returns:
+        ``[K]`` int64 indices into ``N`` of the kept boxes, by descending score, on ``boxes``' device.
+    """
+    _check_boxes(boxes, "boxes", (5, 7), ndim=2)
+    if not isinstance(scores, torch.Tensor) or scores.shape != (boxes.shape[0],):
+        raise ValueError(f"scores must have shape [{boxes.shape[0]}], got "
+                         f"{list(scores.shape) if isinstance(scores, torch.Tensor) else type(scores).__name__}")
+    if torch.isnan(scores).any():
+        raise ValueError("scores hold NaN")
+    if math.isnan(iou_threshold):
+        raise ValueError("iou_threshold is NaN")
+    if max_out is not None and max_out < 0:
+        raise ValueError(f"max_out must be >= 0, got {max_out}")
+    N = boxes.shape[0]
+    if N == 0 or max_out == 0:
+        return torch.zeros(0, dtype=torch.long, device=boxes.device)
+    order = torch.sort(scores.detach(), descending=True, stable=True).indices
+    b5 = _bev(boxes.detach()[order].double())
+    over = _suppression_matrix(b5, iou_threshold, max_pairs)
+    keep = _greedy(over, N if max_out is None else max_out)
+    return order[torch.as_tensor(keep, dtype=torch.long, device=boxes.device)]
+
+
+def _suppression_matrix(b5: torch.Tensor, thr: float, max_pairs: int | None) -> np.ndarray:
+    """``IoU(b5[i], b5[j]) > thr`` for all pairs, bool ``[N, N]`` numpy, built in row blocks."""
+    N = b5.shape[0]
+    area = b5[:, 2] * b5[:, 3]
+    rows = max(1, _MATRIX_BLOCK // N)
+    blocks = []
+    for r0 in range(0, N, rows):
+        inter = _inter_matrix(b5[r0:r0 + rows], b5, max_pairs)
+        iou = _ratio(inter, area[r0:r0 + rows, None] + area[None, :] - inter)
+        blocks.append((iou > thr).cpu().numpy())
+    return np.concatenate(blocks, 0)
+
+
+def _greedy(over: np.ndarray, max_out: int) -> list[int]:
+    """Greedy pass over a score-sorted suppression matrix ``[N, N]``."""
+    N = over.shape[0]
+    suppressed = np.zeros(N, dtype=bool)
+    keep: list[int] = []
+    for i in range(N):
+        if suppressed[i]:
+            continue
+        keep.append(i)
+        if len(keep) >= max_out:
+            break
+        suppressed[i + 1:] |= over[i, i + 1:]
+    return keep
+
+
+# --------------------------------------------------------------------------------------------
+# box coders
+# --------------------------------------------------------------------------------------------
+
+class ResidualCoder:
+    """Residual encoding of boxes relative to reference (anchor) boxes.
+
+    With reference ``(xa, ya, za, la, wa, ha, ra)`` and ``d = sqrt(la^2 + wa^2)`` the code is
+    ``((x - xa)/d, (y - ya)/d, (z - za)/ha, log(l/la), log(w/wa), log(h/ha), yaw code)`` where the
+    yaw code is the plain difference ``yaw - ra`` (``code_size`` 7, default) or, with
+    ``encode_angle_by_sincos``, the pair ``(cos yaw - cos ra, sin yaw - sin ra)`` (``code_size``
+    8; decoding then returns yaw in ``(-pi, pi]``). Box sizes are floored at 1e-5 before the log.
+
+    For point-based detectors, :meth:`anchors_from_points` builds reference boxes from points and a
+    mean size.
+    """
+
+    def __init__(self, encode_angle_by_sincos: bool = False):
+        self.encode_angle_by_sincos = encode_angle_by_sincos
+
+    @property
+    def code_size(self) -> int:
+        return 8 if self.encode_angle_by_sincos else 7
+
+    @staticmethod
+    def anchors_from_points(points: torch.Tensor, mean_size: torch.Tensor) -> torch.Tensor:
+        """Reference boxes centred on points: ``points [N, 3+]``, ``mean_size [N, 3] | [3]`` ->
+        ``[N, 7]`` with yaw 0."""
+        size = torch.as_tensor(mean_size, dtype=points.dtype, device=points.device)
+        size = size.expand(points.shape[0], 3)
+        return torch.cat([points[:, :3], size, points.new_zeros(points.shape[0], 1)], 1)
+
+    @staticmethod
+    def _check_anchors(anchors: torch.Tensor) -> None:
+        _check_boxes(anchors, "anchors", (7,))
+        if (anchors[..., 3:6] <= 0).any():
+            raise ValueError("anchors must have positive sizes")
+
+    def encode(self, boxes: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+        """Encode boxes against references.
+
+        Args:
+            boxes: ``[..., 7]`` float target boxes.
+            anchors: ``[..., 7]`` reference boxes, broadcastable to ``boxes``.
+
+        Returns:
+            ``[..., code_size]`` codes.
+        """
+        _check_boxes(boxes, "boxes", (7,))
+        self._check_anchors(anchors)
+        xa, ya, za, la, wa, ha, ra = anchors.unbind(-1)
+        x, y, z, l, w, h, r = boxes.unbind(-1)
+        diag = torch.sqrt(la ** 2 + wa ** 2)
+        size = torch.stack([l, w, h], -1).clamp_min(_MIN_SIZE)
+        codes = [(x - xa) / diag, (y - ya) / diag, (z - za) / ha,
+                 *torch.log(size / torch.stack([la, wa, ha], -1)).unbind(-1)]
+        if self.encode_angle_by_sincos:
+            codes += [torch.cos(r) - torch.cos(ra), torch.sin(r) - torch.sin(ra)]
+        else:
+            codes.append(r - ra)
+        return torch.stack(torch.broadcast_tensors(*codes), -1)
+
+    def decode(self, codes: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+        """Invert :meth:`encode`.
+
+        Args:
+            codes: ``[..., code_size]`` float codes.
+            anchors: ``[..., 7]`` reference boxes, broadcastable.
+
+        Returns:
+            ``[..., 7]`` boxes.
+        """
+        if codes.shape[-1] != self.code_size:
+            raise ValueError(f"codes must have {self.code_size} columns, got {list(codes.shape)}")
+        self._check_anchors(anchors)
+        xa, ya, za, la, wa, ha, ra = anchors.unbind(-1)
+        diag = torch.sqrt(la ** 2 + wa ** 2)
+        xt, yt, zt, lt, wt, ht = codes[..., :6].unbind(-1)
+        if self.encode_angle_by_sincos:
+            r = torch.atan2(codes[..., 7] + torch.sin(ra), codes[..., 6] + torch.cos(ra))
+        else:
+            r = codes[..., 6] + ra
+        parts = [xt * diag + xa, yt * diag + ya, zt * ha + za,
+                 torch.exp(lt) * la, torch.exp(wt) * wa, torch.exp(ht) * ha, r]
+        return torch.stack(torch.broadcast_tensors(*parts), -1)
+
+
+class BinBasedCoder:
+    """PointRCNN's bin-based box encoding of proposals from foreground points.
+
+    Per point, the BEV offsets (LiDAR x and y) from the point to the box centre are shifted into
+    ``[0, 2 * loc_scope]``, classified into ``K = 2 * loc_scope / loc_bin_size`` bins and refined by
+    a residual normalised by the bin size (in ``[-0.5, 0.5]``); offsets beyond the scope are
+    clamped to it. The vertical offset ``z_box - z_point`` is regressed directly (metres). Yaw,
+    taken modulo ``2*pi``, is classified into ``H = num_heading_bin`` bins centred on
+    ``k * 2*pi/H`` with a residual normalised by half a bin (in ``[-1, 1]``). Sizes are residuals
+    relative to a mean size: ``(lwh - mean) / mean``.
+
+    Prediction layout (``code_size = 4K + 1 + 2H + 3`` columns)::
+
+        [0, K)            x-bin logits
+        [K, 2K)           y-bin logits
+        [2K, 3K)          x residuals, one per x bin (the one at the chosen bin is used)
+        [3K, 4K)          y residuals, one per y bin
+        [4K]              z offset
+        [4K+1, 4K+1+H)    heading-bin logits
+        [4K+1+H, 4K+1+2H) heading residuals, one per heading bin
+        [4K+1+2H, +3)     size residuals (l, w, h)
+    """
+
+    def __init__(self, loc_scope: float = 3.0, loc_bin_size: float = 0.5, num_heading_bin: int = 12):
+        bins = 2 * loc_scope / loc_bin_size
+        if loc_scope <= 0 or loc_bin_size <= 0 or abs(bins - round(bins)) > 1e-6:
+            raise ValueError(f"2 * loc_scope ({loc_scope}) must be a positive multiple of "
+                             f"loc_bin_size ({loc_bin_size})")
+        if num_heading_bin < 1:
+            raise ValueError(f"num_heading_bin must be >= 1, got {num_heading_bin}")
+        self.loc_scope = float(loc_scope)
+        self.loc_bin_size = float(loc_bin_size)
+        self.num_loc_bin = int(round(bins))
+        self.num_heading_bin = int(num_heading_bin)
+
+    @property
+    def code_size(self) -> int:
+        return 4 * self.num_loc_bin + 1 + 2 * self.num_heading_bin + 3
+
+    def _slices(self) -> dict[str, slice]:
+        K, H = self.num_loc_bin, self.num_heading_bin
+        o = 4 * K + 1
+        return {"x_bin": slice(0, K), "y_bin": slice(K, 2 * K), "x_res": slice(2 * K, 3 * K),
+                "y_res": slice(3 * K, 4 * K), "z_res": slice(4 * K, o), "heading_bin": slice(o, o + H),
+                "heading_res": slice(o + H, o + 2 * H), "size_res": slice(o + 2 * H, o + 2 * H + 3)}
+
+    @property
+    def _angle_per_bin(self) -> float:
+        return 2 * math.pi / self.num_heading_bin
+
+    @staticmethod
+    def _mean(mean_size, points: torch.Tensor) -> torch.Tensor:
+        mean = torch.as_tensor(mean_size, dtype=points.dtype, device=points.device)
+        if mean.shape not in ((3,), (points.shape[0], 3)):
+            raise ValueError(f"mean_size must have shape [3] or [{points.shape[0]}, 3], got {list(mean.shape)}")
+        if (mean <= 0).any():
+            raise ValueError("mean_size must be positive")
+        return mean.expand(points.shape[0], 3)
+
+    def encode(self, points: torch.Tensor, boxes: torch.Tensor, mean_size) -> dict[str, torch.Tensor]:
+        """Training targets for each (point, box) pair.
+
+        Args:
+            points: ``[N, 3+]`` float points.
+            boxes: ``[N, 7]`` float boxes, the box each point belongs to.
+            mean_size: ``[3]`` or ``[N, 3]`` mean (l, w, h) of the class.
+
+        Returns:
+            dict with int64 ``x_bin``, ``y_bin``, ``heading_bin`` ``[N]`` and float ``x_res``,
+            ``y_res`` (in bin sizes), ``z_res`` (metres), ``heading_res`` (in half bins) ``[N]``
+            and ``size_res`` ``[N, 3]``.
+        """
+        _check_boxes(boxes, "boxes", (7,), ndim=2)
+        if points.dim() != 2 or points.shape[1] < 3 or points.shape[0] != boxes.shape[0]:
+            raise ValueError(f"points must be [{boxes.shape[0]}, 3+], got {list(points.shape)}")
+        mean = self._mean(mean_size, points)
+        K, size = self.num_loc_bin, self.loc_bin_size
+        shift = (boxes[:, :2] - points[:, :2] + self.loc_scope).clamp(0.0, 2 * self.loc_scope)
+        loc_bin = torch.floor(shift / size).long().clamp_(0, K - 1)
+        loc_res = shift / size - (loc_bin.to(shift.dtype) + 0.5)
+        apb = self._angle_per_bin
+        yaw = torch.remainder(torch.remainder(boxes[:, 6], 2 * math.pi) + apb / 2, 2 * math.pi)
+        h_bin = torch.floor(yaw / apb).long().clamp_(0, self.num_heading_bin - 1)
+        h_res = (yaw - (h_bin.to(yaw.dtype) + 0.5) * apb) / (apb / 2)
+        return {"x_bin": loc_bin[:, 0], "y_bin": loc_bin[:, 1], "x_res": loc_res[:, 0],
+                "y_res": loc_res[:, 1], "z_res": boxes[:, 2] - points[:, 2],
+                "heading_bin": h_bin, "heading_res": h_res, "size_res": (boxes[:, 3:6] - mean) / mean}
+
+    def _check_pred(self, pred: torch.Tensor) -> None:
+        if pred.dim() != 2 or pred.shape[1] != self.code_size:
+            raise ValueError(f"prediction must be [N, {self.code_size}], got {list(pred.shape)}")
+
+    def decode(self, points: torch.Tensor, pred: torch.Tensor, mean_size) -> torch.Tensor:
+        """Boxes from predictions (arg-max bins plus the residual at that bin).
+
+        Args:
+            points: ``[N, 3+]`` float points.
+            pred: ``[N, code_size]`` predictions in the documented layout.
+            mean_size: ``[3]`` or ``[N, 3]``.
+
+        Returns:
+            ``[N, 7]`` boxes, yaw in ``[-pi, pi)``.
+        """
+        self._check_pred(pred)
+        sl = self._slices()
+        mean = self._mean(mean_size, points)
+
+        def pick(bin_key: str, res_key: str) -> tuple[torch.Tensor, torch.Tensor]:
+            idx = pred[:, sl[bin_key]].argmax(1, keepdim=True)
+            return idx.squeeze(1).to(pred.dtype), pred[:, sl[res_key]].gather(1, idx).squeeze(1)
+
+        size = self.loc_bin_size
+        xb, xr = pick("x_bin", "x_res")
+        yb, yr = pick("y_bin", "y_res")
+        x = points[:, 0] + (xb + 0.5 + xr) * size - self.loc_scope
+        y = points[:, 1] + (yb + 0.5 + yr) * size - self.loc_scope
+        z = points[:, 2] + pred[:, sl["z_res"]].squeeze(1)
+        hb, hr = pick("heading_bin", "heading_res")
+        yaw = limit_period((hb + hr / 2) * self._angle_per_bin)
+        lwh = mean * (1 + pred[:, sl["size_res"]])
+        return torch.cat([torch.stack([x, y, z], 1), lwh, yaw.unsqueeze(1)], 1)
+
+    def loss(self, pred: torch.Tensor, targets: dict[str, torch.Tensor], weights: torch.Tensor | None = None,
+             size_weight: float = 3.0, beta: float = 1.0) -> dict[str, torch.Tensor]:
+        """PointRCNN's bin-based regression loss.
+
+        Cross-entropy for the x, y and heading bins; smooth-L1 (``beta``) for the residuals at the
+        target bins, the z offset and the size residuals. Each term is a weighted mean over points.
+
+        Args:
+            pred: ``[N, code_size]`` predictions.
+            targets: the dict returned by :meth:`encode`.
+            weights: optional ``[N]`` per-point weights (e.g. a foreground mask); default all 1.
+            size_weight: weight of the size term in the total (3, as PointRCNN's RPN).
+
+        Returns:
+            dict of scalar terms ``loc`` (x/y bins, x/y residuals, z), ``angle`` (heading bin and
+            residual), ``size``, and ``loss = loc + angle + size_weight * size``.
+        """
+        self._check_pred(pred)
+        sl = self._slices()
+        w = pred.new_ones(pred.shape[0]) if weights is None else weights.to(pred.dtype)
+        norm = w.sum().clamp_min(torch.finfo(pred.dtype).eps)
+
+        def mean(per_point: torch.Tensor) -> torch.Tensor:
+            return (per_point * w).sum() / norm
+
+        def ce(key: str) -> torch.Tensor:
+            return mean(F.cross_entropy(pred[:, sl[key]], targets[key], reduction="none"))
+
+        def at_bin(bin_key: str, res_key: str) -> torch.Tensor:
+            got = pred[:, sl[res_key]].gather(1, targets[bin_key].unsqueeze(1)).squeeze(1)
+            return mean(F.smooth_l1_loss(got, targets[res_key].to(pred.dtype), reduction="none", beta=beta))
+
+        z = F.smooth_l1_loss(pred[:, sl["z_res"]].squeeze(1), targets["z_res"].to(pred.dtype),
+                             reduction="none", beta=beta)
+        size = F.smooth_l1_loss(pred[:, sl["size_res"]], targets["size_res"].to(pred.dtype),
+                                reduction="none", beta=beta).sum(1)
+        loc = ce("x_bin") + ce("y_bin") + at_bin("x_bin", "x_res") + at_bin("y_bin", "y_res") + mean(z)
+        angle = ce("heading_bin") + at_bin("heading_bin", "heading_res")
+        size = mean(size)
+        return {"loc": loc, "angle": angle, "size": size, "loss": loc + angle + size_weight * size}
