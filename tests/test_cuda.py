@@ -38,3 +38,18 @@ def test_models_on_cuda_match_cpu(preset):
         ref = model(*args)
         out = model.cuda()(*[a.cuda() for a in args]).cpu()
     assert ((out - ref).abs().max() / ref.abs().max()) < 1e-4
+
+
+@pytest.mark.parametrize("amp", ["off", "bf16", "fp16"])
+def test_training_on_cuda_with_mixed_precision(tmp_path, amp):
+    """The trainer on CUDA (train.device=cuda) with each autocast mode: finite losses that fall."""
+    from conftest import TINY
+    from pointenet.engine.config import load_config
+    from pointenet.engine.trainer import Trainer
+
+    cfg = load_config(None, None, [*TINY, "train.epochs=3", "train.device=cuda", f"train.amp={amp}"])
+    metrics = Trainer(cfg, tmp_path, progress=False).fit()
+    import csv
+    losses = [float(r["train_loss"]) for r in csv.DictReader(open(tmp_path / "log.csv"))]
+    assert all(torch.isfinite(torch.tensor(losses))) and losses[-1] < losses[0]
+    assert 0.0 <= metrics["test_oa"] <= 1.0

@@ -91,3 +91,18 @@ def test_sync_batchnorm_equals_full_batch(tmp_path):
     for got, want in zip(parts[0]["grads"], [p.grad for p in ref.parameters()]):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(parts[0]["running"], ref.bn.running_var)
+
+
+def test_amp_flag_leaves_cpu_training_unchanged(tmp_path):
+    """``train.amp`` is a CUDA feature: on CPU a bf16 run is the fp32 run, bit for bit."""
+    from pointenet.engine.config import load_config
+    from pointenet.engine.trainer import Trainer
+
+    logs = []
+    for amp in ("off", "bf16"):
+        cfg = load_config(None, None, [*TINY, "train.epochs=1", "train.device=cpu", f"train.amp={amp}"])
+        Trainer(cfg, tmp_path / amp, progress=False).fit()
+        logs.append([{k: v for k, v in row.items() if k != "seconds"} for row in _log(tmp_path / amp)])
+    assert logs[0] == logs[1]
+    with pytest.raises(ValueError, match="train.amp"):
+        Trainer(load_config(None, None, [*TINY, "train.amp=fp8"]), tmp_path / "bad", progress=False)

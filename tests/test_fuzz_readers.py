@@ -62,3 +62,57 @@ def test_garbage_files(tmp_path, suffix, blob):
     path = tmp_path / f"garbage{suffix}"
     path.write_bytes(blob)
     _check(path)
+
+
+def _valid_h5(tmp_path) -> bytes:
+    h5py = pytest.importorskip("h5py")
+    path = tmp_path / "valid.h5"
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as f:
+        f["data"] = rng.random((4, 32, 3)).astype(np.float32)
+        f["label"] = rng.integers(0, 3, (4, 1)).astype(np.uint8)
+    return path.read_bytes()
+
+
+@FUZZ
+@given(data=st.data())
+def test_truncated_and_corrupted_h5(tmp_path, data):
+    """The HDF5 reader (ModelNet40 h5, ScanObjectNN) on truncated / bit-flipped files."""
+    from pointenet.data.modelnet import read_h5_arrays
+
+    raw = bytearray(_valid_h5(tmp_path))
+    raw = raw[:data.draw(st.integers(0, len(raw)))]
+    for _ in range(data.draw(st.integers(0, 6))):
+        if raw:
+            raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    path = tmp_path / "fuzzed.h5"
+    path.write_bytes(bytes(raw))
+    try:
+        points, labels = read_h5_arrays(path)
+    except PointFileError as err:
+        assert path.name in str(err)
+        return
+    assert points.dtype == np.float32 and points.ndim == 3 and points.shape[2] == 3
+    assert np.isfinite(points).all() and labels.dtype == np.int64 and len(labels) == len(points)
+
+
+@pytest.mark.parametrize("layout", ["data-is-group", "string-label", "scalar-data", "2d-data",
+                                    "label-too-short", "nan", "float-label", "no-label"])
+def test_adversarial_h5_layouts(tmp_path, layout):
+    h5py = pytest.importorskip("h5py")
+    from pointenet.data.modelnet import read_h5_arrays
+
+    path = tmp_path / f"{layout}.h5"
+    pts = np.zeros((3, 8, 3), np.float32)
+    with h5py.File(path, "w") as f:
+        data = {"scalar-data": np.float32(1), "2d-data": pts[0], "nan": np.full_like(pts, np.nan)}.get(layout, pts)
+        if layout == "data-is-group":
+            f.create_group("data")
+        else:
+            f["data"] = data
+        label = {"string-label": np.array([b"a", b"b", b"c"]), "label-too-short": np.zeros(2, np.int64),
+                 "float-label": np.zeros(3, np.float32)}.get(layout, np.zeros(3, np.int64))
+        if layout != "no-label":
+            f["label"] = label
+    with pytest.raises(PointFileError, match=path.name):
+        read_h5_arrays(path)

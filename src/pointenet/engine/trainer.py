@@ -116,7 +116,8 @@ class Trainer:
             self.sched = make_scheduler(self.opt, t)
         self.rows = shard_rows(int(t["batch_size"]), self.dist) if self.dist.enabled else slice(None)
         self.net = self._parallel(bool(t.get("sync_bn", True)))
-        amp = str(t.get("amp", "off"))
+        amp = t.get("amp", "off")
+        amp = "off" if amp in (False, None) else str(amp)  # YAML reads a bare `off` as False
         if amp not in AMP_DTYPES:
             raise ValueError(f"train.amp={amp!r}; choose off, bf16 or fp16")
         self.amp = AMP_DTYPES[amp] if self.device.type == "cuda" else None
