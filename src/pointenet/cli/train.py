@@ -39,8 +39,13 @@ def run(args) -> int:
     if args.json:
         print(json.dumps(metrics))
     else:
-        line = f"done: best val OA {metrics['val_oa']:.4f} (epoch {metrics['best_epoch']})"
-        if "test_oa" in metrics:
-            line += f", test OA {metrics['test_oa']:.4f}, test mAcc {metrics['test_macc']:.4f}"
-        print(line + f"; outputs in {out}")
+        print(summary_line(metrics, trainer.task.LOG_METRICS) + f"; outputs in {out}")
     return 0
+
+
+def summary_line(metrics: dict, names) -> str:
+    """``done: best val OA 0.9800 (epoch 23), test OA ...`` for whatever the task logs."""
+    show = lambda split: ", ".join(f"{split} {m} {metrics[f'{split}_{m}']:.4f}" for m in names  # noqa: E731
+                                   if f"{split}_{m}" in metrics)
+    line = f"done: best epoch {metrics['best_epoch']}: {show('val')}"
+    return line + (f"; {show('test')}" if any(f"test_{m}" in metrics for m in names) else "")

@@ -67,8 +67,9 @@ def select_device(name: str = "auto") -> torch.device:
 AMP_DTYPES = {"off": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
-def _loader(ds, batch_size: int, shuffle: bool, generator=None) -> DataLoader:
-    return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=shuffle, generator=generator)
+def _loader(ds, batch_size: int, shuffle: bool, generator=None, collate=None) -> DataLoader:
+    return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=shuffle, generator=generator,
+                      collate_fn=collate)
 
 
 def data_options(data_cfg: dict[str, Any]) -> dict[str, Any]:
@@ -101,6 +102,7 @@ class Trainer:
             torch.cuda.set_device(self.device)
         self.progress = progress and self.dist.is_main
         self.task_name, self.task = task_for(cfg["model"]["name"])
+        self.collate = getattr(self.task, "collate", None)  # variable-size batches (detection)
         self.generator = seed_everything(int(t["seed"]))
         self.train_set, self.val_set = build_split(cfg, "train"), build_split(cfg, "val")
         spec = dict(cfg["model"], **self.task.model_args(self.train_set))
@@ -168,9 +170,9 @@ class Trainer:
             (self.out / "config.yaml").write_text(yaml.safe_dump(self.cfg, sort_keys=False))
             self._write_log(log)  # on resume: exactly the epochs the checkpoint holds
         bs = int(t["batch_size"])
-        val_loader = _loader(self.val_set, bs, False)
+        val_loader = _loader(self.val_set, bs, False, collate=self.collate)
         while self.epoch < int(t["epochs"]):
-            self.history.append(self._epoch(_loader(self.train_set, bs, True, self.generator), val_loader))
+            self.history.append(self._epoch(_loader(self.train_set, bs, True, self.generator, self.collate), val_loader))
             if main:
                 save_checkpoint(self.out / "last.pt", self.state())
                 with log.open("a", newline="") as fh:
@@ -268,7 +270,8 @@ class Trainer:
         except ValueError:
             test = None
         if test is not None:
-            res = self.task.evaluate(best, _loader(test, int(self.cfg["train"]["batch_size"]), False), test,
+            loader = _loader(test, int(self.cfg["train"]["batch_size"]), False, collate=self.collate)
+            res = self.task.evaluate(best, loader, test,
                                      **self._eval_options(final=True))
             metrics.update({f"test_{m}": res[m] for m in self.task.LOG_METRICS})
         (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
