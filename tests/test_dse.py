@@ -171,6 +171,13 @@ def test_distance_target_two_hot_expectation():
     want = 0.2 + 0.8 * (r / 50).clamp(max=1)
     assert torch.allclose(branch.target_value(xyz), want, atol=1e-6)
     assert torch.allclose((tgt * branch.values).sum(-1), want, atol=1e-6)
+    # the same branch on points in a camera-like frame whose ground plane is (x, z)
+    cam = DistanceFactor(bins=6, d_min=0.2, max_range=50.0, plane_axes=(0, 2))
+    cam.load_state_dict(branch.state_dict())
+    xyz_cam = xyz[..., [0, 2, 1]]
+    assert torch.equal(cam.target(xyz_cam), tgt) and torch.equal(cam(xyz_cam)[0], branch(xyz)[0])
+    with pytest.raises(ValueError, match="plane_axes"):
+        DistanceFactor(plane_axes=(1, 1))
 
 
 def test_distance_branch_learns_range_map():
@@ -272,8 +279,8 @@ def _final_step(m, x):
     """Inputs of the last feature-propagation step (``xyz, skip, src_xyz, src_feat``) and of its
     fuse layer (``concat(skip, interpolated)``), captured by hooks during ``m(x)``."""
     got = {}
-    h1 = m.decoder[-1].register_forward_hook(lambda mod, inp, out: got.setdefault("fp", inp))
-    h2 = m.decoder[-1].fuse.register_forward_hook(lambda mod, inp, out: got.setdefault("fuse", inp[0]))
+    h1 = m.decoder[-1].register_forward_hook(lambda mod, inp, out: got.update(fp=inp))  # (returns None)
+    h2 = m.decoder[-1].fuse.register_forward_hook(lambda mod, inp, out: got.update(fuse=inp[0]))
     with torch.no_grad():
         out = m(x)
     h1.remove()
@@ -302,13 +309,15 @@ def test_scene_mge_keeps_every_point_in_first_stage_rows_exact():
     """With the first stage keeping all N points (reducer 1), the final interpolation at each input
     point returns the first-level feature of that very point (FPS reorders; rows must not)."""
     torch.manual_seed(0)
-    m = SceneMGE(**{**TINY, "reducers": (1, 4, 4)}).eval()
-    x = lidar_frame(300)
+    # float64: in float32 the squared distances of points ~70 m from the sensor carry ~1e-3 m^2 of
+    # cancellation error (|a|^2 + |b|^2 - 2ab), enough to blur the weight of a coincident point
+    m = SceneMGE(**{**TINY, "reducers": (1, 4, 4)}).double().eval()
+    x = lidar_frame(300).double()
     (xyz, skip, src_xyz, src_feat), fuse_in, _ = _final_step(m, x)
     assert src_xyz.shape[1] == 300 and not torch.equal(src_xyz, xyz)  # same points, FPS order
     match = torch.cdist(xyz[0].double(), src_xyz[0].double()).argmin(1)  # level-1 row of input point i
     assert match.unique().numel() == 300 and torch.equal(src_xyz[0, match], xyz[0])
-    assert torch.allclose(fuse_in[0, :, skip.shape[-1]:], src_feat[0, match], atol=1e-5)
+    assert torch.allclose(fuse_in[0, :, skip.shape[-1]:], src_feat[0, match], atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------- plug-in ----

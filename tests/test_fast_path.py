@@ -63,7 +63,7 @@ def test_fused_batch_norm_matches_autograd_over_many_chunks(monkeypatch, relu):
     x = torch.randn(1000, 6, dtype=torch.double, requires_grad=True)
     w = torch.rand(6, dtype=torch.double, requires_grad=True)
     b = torch.randn(6, dtype=torch.double, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda x, w, b: layers._TrainBatchNormAct.apply(x, w, b, 1e-5, relu)[0],
+    assert torch.autograd.gradcheck(lambda x, w, b: layers._TrainBatchNormAct.apply(x, w, b, 1e-5, relu, False)[0],
                                     (x, w, b))
     bn, bn_ref = torch.nn.BatchNorm1d(6).double(), torch.nn.BatchNorm1d(6).double()
     y = layers.batch_norm_rows(x, bn, relu=relu)

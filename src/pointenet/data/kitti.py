@@ -46,7 +46,6 @@ with the file or folder path.  Arrays use numpy; geometry is computed in float64
 
 from __future__ import annotations
 
-import math
 import os
 import struct
 from pathlib import Path

@@ -49,7 +49,7 @@ import os
 import struct
 import time
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
@@ -157,8 +157,9 @@ def _car_parts(l, w, h, rng, van=False):
     glass = 0.06 + 0.25 * paint
     parts = []
     if van:
-        parts.append((_box_part(l / 2 - 0.1 * l, 0, 0.3, 0.5 * h, 0.2 * l - e, w - 2 * e), paint))
-        parts.append((_box_part(-0.1 * l, 0, 0.3, h - e, 0.8 * l - e, w - 2 * e), paint))
+        split = 0.3 * l                                   # the hood ends, the box body starts
+        parts.append((_box_part((split + l / 2 - e) / 2, 0, 0.3, 0.5 * h, l / 2 - e - split, w - 2 * e), paint))
+        parts.append((_box_part((split - l / 2 + e) / 2, 0, 0.3, h - e, split + l / 2 - e, w - 2 * e), paint))
     else:
         top = 0.58 * h
         parts.append((_box_part(0, 0, 0.28, top, l - 2 * e, w - 2 * e), paint))
@@ -178,8 +179,8 @@ def _pedestrian_parts(l, w, h, rng):
     parts = []
     for side in (-1, 1):
         parts.append((("cyl", side * stride * 0.14 * sx, side * 0.09 * sy, 0.075, 0.0, 0.48 * h), cloth))
-        parts.append((_box_part(-side * stride * 0.08 * sx, side * 0.27 * sy, 0.45 * h, 0.79 * h, 0.1, 0.09), cloth))
-    parts.append((_box_part(0, 0, 0.47 * h, 0.8 * h, 0.24 * sx, 0.44 * sy), cloth))
+        parts.append((_box_part(-side * stride * 0.08 * sx, side * 0.215 * sy, 0.45 * h, 0.79 * h, 0.1, 0.09 * sy), cloth))
+    parts.append((_box_part(0, 0, 0.47 * h, 0.8 * h, 0.24 * sx, 0.34 * sy), cloth))
     r = 0.105
     parts.append((("sph", 0.0, 0.0, h - e - r, r), 0.35))
     return parts
@@ -189,7 +190,7 @@ def _cyclist_parts(l, w, h, rng):
     e = _INSET
     sx, sy, sz = l / 1.76, w / 0.6, h / 1.73
     cloth = rng.uniform(0.1, 0.5)
-    parts = [(_box_part(side * 0.52 * sx, 0, 0.0, 0.66 * sz, 0.66 * sx, 0.05), 0.1) for side in (-1, 1)]
+    parts = [(_box_part(side * 0.5 * sx, 0, 0.0, 0.64 * sz, 0.64 * sx, 0.05), 0.1) for side in (-1, 1)]
     parts.append((_box_part(0, 0, 0.45 * sz, 0.72 * sz, 0.8 * sx, 0.05), 0.4))
     parts.append((_box_part(0.42 * sx, 0, 0.95 * sz, 1.02 * sz, 0.06, 0.5 * sy), 0.4))
     parts.append((_box_part(-0.05 * sx, 0, 0.45 * sz, 0.95 * sz, 0.3 * sx, 0.3 * sy), cloth))
@@ -417,14 +418,16 @@ def _generate_scene(rng):
     Returns ``(objects, distractors, road)`` where ``distractors`` are ``(geom, albedo, porosity)``
     with z measured from the ground, and ``road`` the parameters of the ground's markings.
     """
-    W = rng.uniform(7.0, 14.0)                       # road width
-    n_lanes = max(2, int(round(W / 3.5)))
-    lane_w = W / n_lanes
-    lanes = -W / 2 + (np.arange(n_lanes) + 0.5) * lane_w
-    right = lanes[lanes < 0]
-    y_ego = float(rng.choice(right)) + rng.normal(0, 0.2)
+    n_lanes = int(rng.choice([2, 2, 3, 4]))
+    lane_w = rng.uniform(3.0, 3.7)
+    travel = n_lanes * lane_w / 2                     # half width of the travel lanes
+    parking = {side: rng.random() < 0.65 for side in (-1, 1)}
+    edge = {side: travel + 2.3 * parking[side] for side in (-1, 1)}   # |Y| of each kerb
+    lanes = -travel + (np.arange(n_lanes) + 0.5) * lane_w
+    forward = np.arange(n_lanes) < n_lanes / 2       # right-hand traffic: right lanes go +X
+    y_ego = float(rng.choice(lanes[forward])) + rng.normal(0, 0.2)
     sidewalk = rng.uniform(2.0, 5.0)
-    road = {"width": W, "y_ego": y_ego, "heading": rng.uniform(-0.12, 0.12), "sidewalk": sidewalk,
+    road = {"edges": (-edge[-1], edge[1]), "travel": travel, "y_ego": y_ego, "heading": rng.uniform(-0.12, 0.12),
             "lanes": lanes, "asphalt": rng.uniform(0.1, 0.2), "pavement": rng.uniform(0.22, 0.4)}
     layout = _Layout()
     layout.add((-0.9, y_ego, 4.6, 2.0, 0.0), margin=2.0)   # the ego vehicle and a clearance around it
@@ -441,7 +444,7 @@ def _generate_scene(rng):
     # buildings, fences and hedges along both sides
     open_side = {}
     for side in (-1, 1):
-        edge = W / 2 + sidewalk
+        kerb = edge[side] + sidewalk
         open_side[side] = rng.random() < 0.3
         x = rng.uniform(-70, -50)
         while x < 100:
@@ -453,15 +456,18 @@ def _generate_scene(rng):
             if not in_cross(xc, length / 2):
                 if kind < 0.75:
                     depth, height = rng.uniform(6, 12), rng.uniform(4, 15)
-                    yc = side * (edge + rng.uniform(0, 3) + depth / 2)
-                    geom, albedo, porosity = _box_part(xc, yc, 0, height, length, depth), rng.uniform(0.2, 0.6), 0.0
+                    yc = side * (kerb + rng.uniform(0, 3) + depth / 2)
+                    geom = _box_part(xc, yc, 0, height, length, depth)                   # building
+                    albedo, porosity = rng.uniform(0.2, 0.6), 0.0
                 elif kind < 0.9:
-                    yc = side * (edge + 0.3)
-                    geom, albedo, porosity = _box_part(xc, yc, 0, rng.uniform(1, 2), length, 0.1), rng.uniform(0.2, 0.6), 0.3
+                    yc = side * (kerb + 0.3)
+                    geom = _box_part(xc, yc, 0, rng.uniform(1, 2), length, 0.1)          # fence
+                    albedo, porosity = rng.uniform(0.2, 0.6), 0.3
                 else:
                     depth = rng.uniform(0.6, 1.2)
-                    yc = side * (edge + 0.2 + depth / 2)
-                    geom, albedo, porosity = _box_part(xc, yc, 0, rng.uniform(0.8, 1.6), length, depth), rng.uniform(0.15, 0.3), 0.35
+                    yc = side * (kerb + 0.2 + depth / 2)
+                    geom = _box_part(xc, yc, 0, rng.uniform(0.8, 1.6), length, depth)    # hedge
+                    albedo, porosity = rng.uniform(0.15, 0.3), 0.35
                 if layout.try_add((xc, yc, geom[4], geom[5], 0.0), margin=0.2):
                     distract.append((geom, albedo, porosity))
             x += length + rng.uniform(0, 12)
@@ -470,7 +476,7 @@ def _generate_scene(rng):
     for side in (-1, 1):
         x = rng.uniform(-40, -25)
         while x < 90:
-            yc = side * (W / 2 + 0.4)
+            yc = side * (edge[side] + 0.4)
             r = rng.uniform(0.06, 0.15)
             if not in_cross(x) and layout.try_add((x, yc, 2 * r, 2 * r, 0.0), margin=0.2):
                 height = rng.uniform(4, 9)
@@ -480,7 +486,7 @@ def _generate_scene(rng):
             x += rng.uniform(12, 35)
         if rng.random() < 0.6:
             x = rng.uniform(-40, -25)
-            ymid = W / 2 + sidewalk * 0.5 if not open_side[side] else W / 2 + rng.uniform(3, 15)
+            ymid = edge[side] + sidewalk * 0.5 if not open_side[side] else edge[side] + rng.uniform(3, 15)
             while x < 90:
                 yc = side * (ymid + rng.normal(0, 0.3 if not open_side[side] else 3))
                 r = rng.uniform(0.1, 0.3)
@@ -503,46 +509,48 @@ def _generate_scene(rng):
 
     # parked rows at the road edges
     for side in (-1, 1):
-        if rng.random() < 0.7:
+        if parking[side]:
             x = rng.uniform(-25, 8)
-            while x < 75:
+            while x < 60:
                 cls = car_class()
                 l = LABEL_CLASSES[cls][0][0]
                 if rng.random() < 0.75 and not in_cross(x):
                     yaw = (0.0 if rng.random() < 0.6 else math.pi) + rng.normal(0, 0.04)
                     w = LABEL_CLASSES[cls][0][1]
-                    got = add_object(cls, x + l / 2, side * (W / 2 - w / 2 - 0.25), yaw, 0.3)
+                    got = add_object(cls, x + l / 2, side * (edge[side] - w / 2 - 0.25), yaw, 0.3)
                     l = got or l
                 x += l + rng.uniform(0.6, 6.0)
     # moving traffic in the lanes
     for _ in range(int(rng.integers(1, 7))):
-        lane = float(rng.choice(lanes))
-        yaw = (0.0 if lane < 0 else math.pi) + rng.normal(0, 0.03)
-        add_object(car_class(), rng.uniform(-35, 70), lane + rng.normal(0, 0.2), yaw, 1.0)
+        k = int(rng.integers(n_lanes))
+        lane = float(lanes[k])
+        yaw = (0.0 if forward[k] else math.pi) + rng.normal(0, 0.03)
+        add_object(car_class(), rng.uniform(-35, 60), lane + rng.normal(0, 0.2), yaw, 1.0)
     # cross traffic and parking lots
     if cross is not None:
         for _ in range(int(rng.integers(0, 4))):
             side = rng.choice([-1, 1])
-            add_object(car_class(), cross[0] + side * cross[1] / 4, rng.choice([-1, 1]) * rng.uniform(W / 2 + 2, 40),
+            far = rng.choice([-1, 1])
+            add_object(car_class(), cross[0] + side * cross[1] / 4, far * rng.uniform(edge[far] + 2, 40),
                        side * math.pi / 2 + rng.normal(0, 0.03), 1.0)
     for side in (-1, 1):
         if open_side[side] and rng.random() < 0.6:
-            y_row = side * (W / 2 + sidewalk + rng.uniform(3, 8))
+            y_row = side * (edge[side] + sidewalk + rng.uniform(3, 8))
             x = rng.uniform(0, 15)
             for _ in range(int(rng.integers(2, 9))):
                 if rng.random() < 0.8:
                     add_object(car_class(), x, y_row, math.pi / 2 * rng.choice([-1, 1]) + rng.normal(0, 0.08), 0.3)
                 x += rng.uniform(2.5, 3.2)
             for _ in range(int(rng.integers(0, 4))):
-                add_object(car_class(), rng.uniform(0, 50), side * rng.uniform(W / 2 + sidewalk + 2, 35),
+                add_object(car_class(), rng.uniform(0, 45), side * rng.uniform(edge[side] + sidewalk + 2, 35),
                            rng.uniform(-math.pi, math.pi), 0.4)
     # pedestrians: sidewalks, some crossing, some in groups
     for _ in range(min(8, int(rng.poisson(2.2)))):
         side = rng.choice([-1, 1])
         if rng.random() < 0.2:
-            x, y = rng.uniform(5, 35), rng.uniform(-W / 2, W / 2)
+            x, y = rng.uniform(5, 35), rng.uniform(-edge[-1], edge[1])
         else:
-            x, y = rng.uniform(-10, 50), side * (W / 2 + rng.uniform(0.5, sidewalk - 0.3))
+            x, y = rng.uniform(-10, 50), side * (edge[side] + rng.uniform(0.5, sidewalk - 0.3))
         if add_object("Pedestrian", x, y, rng.uniform(-math.pi, math.pi), 0.3) and rng.random() < 0.3:
             for _ in range(int(rng.integers(1, 4))):
                 add_object("Pedestrian", x + rng.normal(0, 1.0), y + rng.normal(0, 0.7), rng.uniform(-math.pi, math.pi), 0.15)
@@ -552,11 +560,11 @@ def _generate_scene(rng):
         yaw = (0.0 if side < 0 else math.pi) + rng.normal(0, 0.1)
         if rng.random() < 0.25:
             yaw = rng.uniform(-math.pi, math.pi)
-        add_object("Cyclist", rng.uniform(-10, 50), side * (W / 2 - rng.uniform(0.4, 1.2)), yaw, 0.4)
+        add_object("Cyclist", rng.uniform(-10, 50), side * (travel - rng.uniform(0.4, 1.0)), yaw, 0.4)
     # clutter: bins, boxes, bollards on the sidewalks
     for _ in range(int(rng.integers(0, 6))):
         side = rng.choice([-1, 1])
-        x, y = rng.uniform(-20, 60), side * (W / 2 + rng.uniform(0.3, sidewalk))
+        x, y = rng.uniform(-20, 60), side * (edge[side] + rng.uniform(0.3, sidewalk))
         l, w, h = rng.uniform(0.4, 1.5), rng.uniform(0.4, 1.0), rng.uniform(0.5, 1.3)
         if layout.try_add((x, y, l, w, 0.0), margin=0.2):
             distract.append((_box_part(x, y, 0.0, h, l, w), rng.uniform(0.1, 0.6), 0.0))
@@ -581,9 +589,9 @@ def _ground_albedo(points, road, rng):
     c, s = math.cos(road["heading"]), math.sin(road["heading"])
     X = c * points[:, 0] + s * points[:, 1]
     Y = -s * points[:, 0] + c * points[:, 1] + road["y_ego"]
-    half = road["width"] / 2
-    alb = np.where(np.abs(Y) < half, road["asphalt"], road["pavement"])
-    lines = np.abs(np.abs(Y) - (half - 0.25)) < 0.07
+    lo, hi = road["edges"]
+    alb = np.where((Y > lo) & (Y < hi), road["asphalt"], road["pavement"])
+    lines = np.abs(np.abs(Y) - (road["travel"] - 0.15)) < 0.07
     lanes = road["lanes"]
     for b in (lanes[:-1] + lanes[1:]) / 2:
         lines |= (np.abs(Y - b) < 0.07) & (np.mod(X, 9.0) < 3.0)
@@ -725,7 +733,7 @@ def write_simulated_kitti(root: PathLike, n_frames: int, seed: int = 0, val_frac
         raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
     training = root / "training"
     if training.is_dir() and any(training.iterdir()) and not overwrite:
-        raise ValueError(f"{training}: already holds files; choose an empty folder or overwrite")
+        raise ValueError(f"{training}: already holds files; choose an empty folder or overwrite (--overwrite)")
     dirs = {k: training / k for k in ("velodyne", "label_2", "calib", "image_2")}
     for d in [*dirs.values(), root / "ImageSets"]:
         d.mkdir(parents=True, exist_ok=True)

@@ -76,3 +76,56 @@ def parts_png(points, truth, pred, out_png: str | Path, title: str = "") -> Path
     fig.savefig(out_png, dpi=100)
     plt.close(fig)
     return Path(out_png)
+
+
+def bev_png(path: str | Path, points, gt_boxes=None, pred_boxes=None, title: str | None = None,
+            limits: tuple[float, float, float, float] | None = None) -> Path:
+    """Bird's-eye view of a LiDAR scene as a PNG.
+
+    ``points [N, 3+]`` (LiDAR frame: x forward, y left), coloured by height z; ``gt_boxes [M, 7]``
+    drawn in green and ``pred_boxes [K, 7]`` (or ``[K, 5]`` BEV boxes) in red, each with a tick
+    from the centre to the front face. Arrays may be numpy or torch. ``limits = (xmin, xmax, ymin,
+    ymax)`` in metres; default: the points' extent.
+    """
+    import torch
+
+    from ..ops.boxes import bev_corners
+
+    plt = _pyplot()
+    pts = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else np.asarray(points)
+    pts = pts.reshape(-1, pts.shape[-1] if pts.ndim else 3)[:, :3].astype(np.float64)
+    fig, ax = plt.subplots(figsize=(10, 10))
+    if len(pts):
+        lo, hi = np.percentile(pts[:, 2], [1, 99])
+        sc = ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=0.3, cmap="viridis", vmin=lo, vmax=max(hi, lo + 1e-3),
+                        linewidths=0, rasterized=True)
+        fig.colorbar(sc, ax=ax, fraction=0.035, pad=0.02, label="z (m)")
+    for boxes, colour, label in ((gt_boxes, "tab:green", "ground truth"), (pred_boxes, "tab:red", "prediction")):
+        if boxes is None:
+            continue
+        b = torch.as_tensor(boxes.detach().cpu() if isinstance(boxes, torch.Tensor) else np.asarray(boxes),
+                            dtype=torch.float64)
+        b = b.reshape(-1, b.shape[-1]) if b.numel() else b.reshape(0, 7)
+        corners = bev_corners(b).numpy()                       # [M, 4, 2], corners 0, 1 = front face
+        for i, c in enumerate(corners):
+            ring = np.vstack([c, c[:1]])
+            ax.plot(ring[:, 0], ring[:, 1], color=colour, linewidth=1.2, label=label if i == 0 else None)
+            front = (c[0] + c[1]) / 2
+            centre = c.mean(0)
+            ax.plot([centre[0], front[0]], [centre[1], front[1]], color=colour, linewidth=1.2)
+    if limits is not None:
+        ax.set_xlim(limits[0], limits[1])
+        ax.set_ylim(limits[2], limits[3])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, forward)")
+    ax.set_ylabel("y (m, left)")
+    if title:
+        ax.set_title(title)
+    if gt_boxes is not None or pred_boxes is not None:
+        handles, _ = ax.get_legend_handles_labels()
+        if handles:
+            ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

@@ -1,8 +1,9 @@
-"""Learnable building blocks: PosE-weighted spatial encoding, MLGA, MAA, MGE, heads."""
+"""Learnable building blocks: PosE-weighted spatial encoding, MLGA, MAA, MGE, DSE."""
 
-from .layers import LinearBN, ResidualBlock
+from .dse import DSE, distance_focal_loss, focal_loss
+from .layers import LinearBN, ResidualBlock, sync_batchnorm
 from .maa import MAA, ConcatAggregation
 from .mge import MGE, MLGA, SpatialEncoding, StageConfig, SurfaceEmbedding, max_mean_pool, normalise_offsets
 
-__all__ = ["LinearBN", "ResidualBlock", "MAA", "ConcatAggregation", "MGE", "MLGA", "SpatialEncoding",
+__all__ = ["DSE", "distance_focal_loss", "focal_loss", "LinearBN", "ResidualBlock", "sync_batchnorm", "MAA", "ConcatAggregation", "MGE", "MLGA", "SpatialEncoding",
            "StageConfig", "SurfaceEmbedding", "max_mean_pool", "normalise_offsets"]

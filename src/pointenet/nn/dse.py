@@ -130,7 +130,9 @@ class DistanceFactor(nn.Module):
 
     Bin ``k`` of ``bins`` has the value ``v_k = d_min + (1 - d_min) k / (bins - 1)``; ``d`` is
     ``sum_k softmax_k v_k``, so ``d in [d_min, 1] ⊂ [0, 1]``. The inputs are divided by
-    ``max_range`` (metres) so that the first layer sees values of order 1.
+    ``max_range`` (metres) so that the first layer sees values of order 1. ``plane_axes`` names
+    the two ground-plane coordinates: ``(0, 1)`` (x, y) in the LiDAR frame, ``(0, 2)`` (x, z) for
+    points in KITTI's rectified camera frame (PointRCNN's convention).
 
     The training target (:meth:`target`) is the value of the point's planar range
     ``r = sqrt(x^2 + y^2)``: ``tau = d_min + (1 - d_min) min(r / max_range, 1)``, as a two-hot
@@ -140,8 +142,13 @@ class DistanceFactor(nn.Module):
     Shapes: xyz ``[..., 3+]`` -> ``(d [...], bin logits [..., bins])``.
     """
 
-    def __init__(self, hidden: int = 32, bins: int = 8, d_min: float = 0.25, max_range: float = 70.0):
+    def __init__(self, hidden: int = 32, bins: int = 8, d_min: float = 0.25, max_range: float = 70.0,
+                 plane_axes: tuple[int, int] = (0, 1)):
         super().__init__()
+        plane_axes = tuple(int(a) for a in plane_axes)
+        if len(plane_axes) != 2 or len(set(plane_axes)) != 2 or not set(plane_axes) <= {0, 1, 2}:
+            raise ValueError(f"plane_axes must be two different axes of 0, 1, 2, got {plane_axes}")
+        self.plane_axes = plane_axes
         if bins < 2:
             raise ValueError(f"the distance branch needs at least 2 bins, got {bins}")
         if not 0 <= d_min < 1:
@@ -153,14 +160,17 @@ class DistanceFactor(nn.Module):
         self.register_buffer("values", torch.linspace(d_min, 1.0, bins), persistent=False)
 
     def forward(self, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = xyz[..., :2].abs() / self.max_range
+        x = self._plane(xyz).abs() / self.max_range
         logits = self.fc2(torch.relu(self.fc1(x)))
         d = (logits.softmax(-1) * self.values.to(logits.dtype)).sum(-1)
         return d, logits
 
+    def _plane(self, xyz: torch.Tensor) -> torch.Tensor:
+        return xyz[..., self.plane_axes]
+
     def target_value(self, xyz: torch.Tensor) -> torch.Tensor:
         """The distance factor a point at ``xyz [..., 3+]`` should get: ``[...]`` in ``[d_min, 1]``."""
-        r = xyz[..., :2].detach().norm(dim=-1)
+        r = self._plane(xyz).detach().norm(dim=-1)
         return self.d_min + (1 - self.d_min) * (r / self.max_range).clamp(max=1.0)
 
     def target(self, xyz: torch.Tensor) -> torch.Tensor:
@@ -213,7 +223,7 @@ class DSE(nn.Module):
         in_dim: channels of ``f^g``.
         dims: widths of the three hidden layers.
         distance: build the distance branch (``False`` for the "DSE without d" ablation).
-        distance_hidden, bins, d_min, max_range: see :class:`DistanceFactor`.
+        distance_hidden, bins, d_min, max_range, plane_axes: see :class:`DistanceFactor`.
         prior: initial foreground probability.
 
     Shapes: features ``[B, N, in_dim]``, xyz ``[B, N, 3+]`` -> :class:`DSEOutput`.
@@ -221,7 +231,7 @@ class DSE(nn.Module):
 
     def __init__(self, in_dim: int, dims: tuple[int, int, int] = (64, 64, 32), distance: bool = True,
                  distance_hidden: int = 32, bins: int = 8, d_min: float = 0.25, max_range: float = 70.0,
-                 prior: float = 0.01):
+                 plane_axes: tuple[int, int] = (0, 1), prior: float = 0.01):
         super().__init__()
         dims = tuple(dims)
         if len(dims) != 3:
@@ -232,13 +242,13 @@ class DSE(nn.Module):
                                     LinearBN(dims[1], dims[2], bias=True))
         self.classifier = nn.Linear(dims[2], 1)
         nn.init.constant_(self.classifier.bias, -float(torch.log(torch.tensor((1 - prior) / prior))))
-        self.distance = DistanceFactor(distance_hidden, bins, d_min, max_range) if distance else None
+        self.distance = DistanceFactor(distance_hidden, bins, d_min, max_range, plane_axes) if distance else None
         self.in_dim, self.out_channels = in_dim, dims[2]
 
     def forward(self, features: torch.Tensor, xyz: torch.Tensor) -> DSEOutput:
         if features.dim() != 3 or features.shape[-1] != self.in_dim:
             raise ValueError(f"DSE expects features [B, N, {self.in_dim}], got {list(features.shape)}")
-        if xyz.shape[:2] != features.shape[:2] or xyz.shape[-1] < 2:
+        if xyz.shape[:2] != features.shape[:2] or xyz.shape[-1] < 3:
             raise ValueError(f"xyz {list(xyz.shape)} must be [B, N, 3+] row-aligned with features "
                              f"{list(features.shape)}")
         sem = self.hidden(features)

@@ -28,8 +28,10 @@ import torch.nn.functional as F
 #: busy (both bound the float64 temporaries to a few tens of MiB at most).
 CPU_PAIRS = 1 << 13
 CUDA_PAIRS = 1 << 18
-#: Entries of an ``[N, M]`` pair matrix screened (bounds test, NMS rows) at once.
+#: Entries of an ``[N, M]`` pair matrix screened (bounds test) at once.
 _MATRIX_BLOCK = 1 << 20
+#: Score-sorted boxes resolved together by :func:`nms_rotated`.
+_NMS_BLOCK = 512
 #: Point-box tests evaluated at once by :func:`points_in_boxes`.
 DEFAULT_POINT_BLOCK = 1 << 20
 #: Size floor applied before taking logarithms in :class:`ResidualCoder`.
@@ -125,6 +127,8 @@ def bev_corners(boxes: torch.Tensor) -> torch.Tensor:
     Returns:
         ``[..., 4, 2]`` corner (x, y), same dtype.
     """
+    if boxes.shape[-1] not in (5, 7):
+        raise ValueError(f"boxes must have shape [..., 5|7], got {list(boxes.shape)}")
     x, y, l, w, yaw = _bev(boxes).unbind(-1)
     sl = boxes.new_tensor(_SIGN_L)
     sw = boxes.new_tensor(_SIGN_W)
@@ -331,23 +335,44 @@ def _half_extent(b5: torch.Tensor) -> torch.Tensor:
     return torch.stack([hl * c + hw * s, hl * s + hw * c], -1)
 
 
-def _inter_matrix(a5: torch.Tensor, b5: torch.Tensor, max_pairs: int | None) -> torch.Tensor:
-    """BEV intersection areas of all pairs, float64 ``[N, M]``; disjoint bounds are skipped."""
-    max_pairs = _pairs(max_pairs, a5.device)
+def _bounds(b5: torch.Tensor) -> torch.Tensor:
+    """Axis-aligned bounds ``[..., 4]`` float32 (centre x, y, half extents x, y) for screening."""
+    b5 = b5.detach()
+    return torch.cat([b5[..., :2], _half_extent(b5)], -1).float()
+
+
+def _near_pairs(a5: torch.Tensor, b5: torch.Tensor, max_pairs: int, upper: bool = False):
+    """Yield index chunks ``(i, j)`` (each at most ``max_pairs`` long, row-major order) of the pairs
+    of ``a5 [N, 5]`` and ``b5 [M, 5]`` whose axis-aligned bounds overlap.
+
+    The screening runs in float32 with a conservative slack, so no overlapping pair is missed (a
+    few touching or barely separated ones may come through; their area computes to 0). With
+    ``upper`` (``a5`` and ``b5`` the same boxes), only pairs ``j > i`` are yielded.
+    """
     N, M = a5.shape[0], b5.shape[0]
-    out = torch.zeros(N, M, dtype=torch.float64, device=a5.device)
     if N == 0 or M == 0:
-        return out
-    ha, hb = _half_extent(a5), _half_extent(b5)
+        return
+    ba, bb = _bounds(a5), _bounds(b5)
+    slack = 1e-5 * (1.0 + max(float(ba.abs().max()), float(bb.abs().max())))
     rows = max(1, _MATRIX_BLOCK // M)
+    cols = torch.arange(M, device=a5.device)
     for r0 in range(0, N, rows):
-        ar, hr = a5[r0:r0 + rows], ha[r0:r0 + rows]
-        near = ((ar[:, None, 0] - b5[None, :, 0]).abs() < hr[:, None, 0] + hb[None, :, 0]) & \
-               ((ar[:, None, 1] - b5[None, :, 1]).abs() < hr[:, None, 1] + hb[None, :, 1])
+        br = ba[r0:r0 + rows]
+        gap_x = (br[:, None, 0] - bb[None, :, 0]).abs_().sub_(br[:, None, 2]).sub_(bb[None, :, 2])
+        gap_y = (br[:, None, 1] - bb[None, :, 1]).abs_().sub_(br[:, None, 3]).sub_(bb[None, :, 3])
+        near = (gap_x < slack) & (gap_y < slack)
+        if upper:
+            near &= cols[None, :] > (r0 + torch.arange(br.shape[0], device=a5.device))[:, None]
         ii, jj = near.nonzero(as_tuple=True)
         for c0 in range(0, ii.numel(), max_pairs):
-            i, j = ii[c0:c0 + max_pairs], jj[c0:c0 + max_pairs]
-            out[r0 + i, j] = _pair_area(ar[i], b5[j])
+            yield ii[c0:c0 + max_pairs] + r0, jj[c0:c0 + max_pairs]
+
+
+def _inter_matrix(a5: torch.Tensor, b5: torch.Tensor, max_pairs: int | None) -> torch.Tensor:
+    """BEV intersection areas of all pairs, float64 ``[N, M]`` (pairs with disjoint bounds skipped)."""
+    out = torch.zeros(a5.shape[0], b5.shape[0], dtype=torch.float64, device=a5.device)
+    for i, j in _near_pairs(a5, b5, _pairs(max_pairs, a5.device)):
+        out[i, j] = _pair_area(a5[i], b5[j])
     return out
 
 
@@ -471,8 +496,11 @@ def nms_rotated(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float,
     """Greedy non-maximum suppression by rotated BEV IoU.
 
     Boxes are visited by descending score (equal scores: lower index first); a box is kept unless
-    its BEV IoU with an already kept box is strictly greater than ``iou_threshold``. The overlap
-    matrix is computed once, in row blocks, and the greedy pass runs over its boolean form.
+    its BEV IoU with an already kept box is strictly greater than ``iou_threshold``. The sorted
+    boxes are taken in blocks of ``_NMS_BLOCK``: each block's IoUs with the boxes kept so far and
+    among themselves are computed at once (pairs with disjoint axis-aligned bounds are skipped)
+    and the greedy pass runs over them; IoUs of boxes already suppressed with later blocks, and
+    of blocks after ``max_out`` boxes are kept, are never computed.
 
     Args:
         boxes: ``[N, 5|7]`` float boxes.
@@ -485,8 +513,8 @@ def nms_rotated(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float,
     """
     _check_boxes(boxes, "boxes", (5, 7), ndim=2)
     if not isinstance(scores, torch.Tensor) or scores.shape != (boxes.shape[0],):
-        raise ValueError(f"scores must have shape [{boxes.shape[0]}], got "
-                         f"{list(scores.shape) if isinstance(scores, torch.Tensor) else type(scores).__name__}")
+        got = list(scores.shape) if isinstance(scores, torch.Tensor) else type(scores).__name__
+        raise ValueError(f"scores must have shape [{boxes.shape[0]}], got {got}")
     if torch.isnan(scores).any():
         raise ValueError("scores hold NaN")
     if math.isnan(iou_threshold):
@@ -497,29 +525,56 @@ def nms_rotated(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float,
     if N == 0 or max_out == 0:
         return torch.zeros(0, dtype=torch.long, device=boxes.device)
     order = torch.sort(scores.detach(), descending=True, stable=True).indices
+    if iou_threshold < 0:                    # every IoU (>= 0) exceeds it: the best box suppresses all
+        return order[:1]
     b5 = _bev(boxes.detach()[order].double())
-    over = _suppression_matrix(b5, iou_threshold, max_pairs)
-    keep = _greedy(over, N if max_out is None else max_out)
-    return order[torch.as_tensor(keep, dtype=torch.long, device=boxes.device)]
+    keep = _greedy_blocks(b5, iou_threshold, N if max_out is None else max_out, max_pairs)
+    return order[keep]
 
 
-def _suppression_matrix(b5: torch.Tensor, thr: float, max_pairs: int | None) -> np.ndarray:
-    """``IoU(b5[i], b5[j]) > thr`` for all pairs, bool ``[N, N]`` numpy, built in row blocks."""
+def _greedy_blocks(b5: torch.Tensor, thr: float, limit: int, max_pairs: int | None) -> torch.Tensor:
+    """Greedy NMS over score-sorted BEV boxes ``[N, 5]`` float64 -> kept positions ``[K]`` int64."""
     N = b5.shape[0]
     area = b5[:, 2] * b5[:, 3]
-    rows = max(1, _MATRIX_BLOCK // N)
-    blocks = []
-    for r0 in range(0, N, rows):
-        inter = _inter_matrix(b5[r0:r0 + rows], b5, max_pairs)
-        iou = _ratio(inter, area[r0:r0 + rows, None] + area[None, :] - inter)
-        blocks.append((iou > thr).cpu().numpy())
-    return np.concatenate(blocks, 0)
+    kept: list[torch.Tensor] = []
+    n_kept = 0
+    for s in range(0, N, _NMS_BLOCK):
+        blk, blk_area = b5[s:s + _NMS_BLOCK], area[s:s + _NMS_BLOCK]
+        alive = torch.ones(blk.shape[0], dtype=torch.bool, device=b5.device)
+        if n_kept:
+            prev = torch.cat(kept)
+            inter = _inter_matrix(blk, b5[prev], max_pairs)
+            alive = ~(_ratio(inter, blk_area[:, None] + area[prev][None, :] - inter) > thr).any(1)
+        local = _greedy(*_suppression_lists(blk, thr, max_pairs), ~alive.cpu().numpy(), limit - n_kept)
+        kept.append(torch.as_tensor(local, dtype=torch.long, device=b5.device) + s)
+        n_kept += len(local)
+        if n_kept >= limit:
+            break
+    return torch.cat(kept)
 
 
-def _greedy(over: np.ndarray, max_out: int) -> list[int]:
-    """Greedy pass over a score-sorted suppression matrix ``[N, N]``."""
-    N = over.shape[0]
-    suppressed = np.zeros(N, dtype=bool)
+def _suppression_lists(b5: torch.Tensor, thr: float, max_pairs: int | None):
+    """The pairs ``i < j`` of score-sorted boxes with ``IoU > thr`` (``thr >= 0``), as CSR numpy
+    arrays ``(offsets [N + 1], columns)``; only pairs with overlapping bounds are clipped."""
+    N = b5.shape[0]
+    area = b5[:, 2] * b5[:, 3]
+    rows, cols = [], []
+    for i, j in _near_pairs(b5, b5, _pairs(max_pairs, b5.device), upper=True):
+        inter = _pair_area(b5[i], b5[j])
+        over = _ratio(inter, area[i] + area[j] - inter) > thr
+        rows.append(i[over])
+        cols.append(j[over])
+    if not rows:
+        return np.zeros(N + 1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    rows_np = torch.cat(rows).cpu().numpy()                  # row-major: already sorted by row
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows_np, minlength=N))])
+    return offsets, torch.cat(cols).cpu().numpy()
+
+
+def _greedy(offsets: np.ndarray, cols: np.ndarray, suppressed: np.ndarray, max_out: int) -> list[int]:
+    """Greedy pass over score-sorted boxes given who suppresses whom (CSR, ``j > i`` only) and
+    which are suppressed already (bool ``[N]``, updated in place)."""
+    N = offsets.shape[0] - 1
     keep: list[int] = []
     for i in range(N):
         if suppressed[i]:
@@ -527,7 +582,7 @@ def _greedy(over: np.ndarray, max_out: int) -> list[int]:
         keep.append(i)
         if len(keep) >= max_out:
             break
-        suppressed[i + 1:] |= over[i, i + 1:]
+        suppressed[cols[offsets[i]:offsets[i + 1]]] = True
     return keep
 
 
@@ -672,7 +727,8 @@ class BinBasedCoder:
     def _mean(mean_size, points: torch.Tensor) -> torch.Tensor:
         mean = torch.as_tensor(mean_size, dtype=points.dtype, device=points.device)
         if mean.shape not in ((3,), (points.shape[0], 3)):
-            raise ValueError(f"mean_size must have shape [3] or [{points.shape[0]}, 3], got {list(mean.shape)}")
+            raise ValueError(f"mean_size must have shape [3] or [{points.shape[0]}, 3], "
+                             f"got {list(mean.shape)}")
         if (mean <= 0).any():
             raise ValueError("mean_size must be positive")
         return mean.expand(points.shape[0], 3)
