@@ -115,9 +115,11 @@ def simulate_gt(seed, n_frames, per_frame=(5, 11), dontcare=True, max_iou_2d=0.5
     return frames
 
 
-def noisy_predictions(gt_annos, seed, sigma=0.3, miss=0.15, fp_rate=1.5, van_as_car=0.3):
+def noisy_predictions(gt_annos, seed, sigma=0.3, miss=0.15, fp_rate=1.5, van_as_car=0.3, dup=0.05,
+                      wrong_class=0.05, round_scores=None):
     """Detections from ground truth: jittered boxes (2D boxes re-projected), misses, scores that
-    favour good boxes, false positives, and some Vans reported as Cars (seeded)."""
+    favour good boxes, duplicates, false positives, some Vans reported as Cars and some objects
+    given another class (seeded)."""
     rng = np.random.default_rng(seed)
     out = []
     for gt in gt_annos:
@@ -127,6 +129,8 @@ def noisy_predictions(gt_annos, seed, sigma=0.3, miss=0.15, fp_rate=1.5, van_as_
                 continue
             if name == "Van" and rng.random() < van_as_car:
                 name = "Car"
+            if rng.random() < wrong_class:
+                name = ("Car", "Pedestrian", "Cyclist", "Van")[rng.integers(4)]
             err = rng.normal(0, 1, 3)
             loc = gt["location"][i] + sigma * err * np.array([1.0, 0.3, 1.0])
             dims = gt["dimensions"][i] * np.exp(rng.normal(0, 0.3 * sigma, 3))
@@ -137,6 +141,8 @@ def noisy_predictions(gt_annos, seed, sigma=0.3, miss=0.15, fp_rate=1.5, van_as_
             score = float(np.clip(rng.uniform(0.2, 1.0) - 0.2 * np.abs(err).mean(), 0.01, 1.0))
             rows.append({"name": name, "alpha": -10.0, "bbox": proj[0], "dimensions": dims,
                          "location": loc, "rotation_y": ry, "score": score})
+            if rng.random() < dup:
+                rows.append(dict(rows[-1], score=score * rng.uniform(0.5, 1.0)))
         for _ in range(rng.poisson(fp_rate)):
             name = ("Car", "Pedestrian", "Cyclist")[rng.integers(3)]
             dims = np.array(SIZES[name]) * rng.uniform(0.9, 1.1, 3)
@@ -148,7 +154,10 @@ def noisy_predictions(gt_annos, seed, sigma=0.3, miss=0.15, fp_rate=1.5, van_as_
                 continue
             rows.append({"name": name, "alpha": -10.0, "bbox": proj[0], "dimensions": dims,
                          "location": loc, "rotation_y": ry, "score": float(rng.uniform(0.01, 0.8))})
-        out.append(_annotation(rows))
+        ann = _annotation(rows)
+        if round_scores is not None:
+            ann["score"] = np.round(ann["score"], round_scores)
+        out.append(ann)
     return out
 
 
@@ -288,3 +297,426 @@ def devkit_oracle(gt_annos, dt_annos, cls, metric, level, min_overlap):
     for t in range(len(thresholds)):
         precision[t] = max(precision[t:])
     return (sum(precision[0::4]) / 11 * 100, sum(precision[1:]) / 40 * 100)
+
+
+def evaluate(gt_rows, dt_rows, classes=("Car", "Pedestrian", "Cyclist")):
+    """kitti_eval of per-frame lists of :func:`obj` rows."""
+    gt = [_annotation(rows) for rows in gt_rows]
+    dt = [_annotation(rows) for rows in dt_rows]
+    return kitti_eval(gt, dt, classes)
+
+
+def assert_all(result, value, classes=None, keys=KEYS, levels=LEVELS):
+    for cls in classes or result:
+        for key in keys:
+            for level in levels:
+                assert result[cls][key][level] == pytest.approx(value, abs=1e-9), (cls, key, level)
+
+
+def car_row(u, score=None, name="Car", height=60.0, z=None, **kw):
+    """A car whose 2D box starts at column ``u`` (boxes 100 px apart never overlap) and whose
+    3D box sits at a matching, distinct place; ``height`` is the 2D box height in pixels."""
+    z = 10.0 + u / 10 if z is None else z
+    return obj(name, [u, 150.0, u + 80.0, 150.0 + height], loc=(u / 20, 1.6, z), score=score, **kw)
+
+
+# --------------------------------------------------------------------------------------- tests
+
+def test_image_box_overlap_by_hand():
+    a = np.array([[0.0, 0.0, 10.0, 10.0]])
+    b = np.array([[5.0, 0.0, 15.0, 10.0], [10.0, 0.0, 20.0, 10.0], [2.0, 2.0, 4.0, 4.0]])
+    assert np.allclose(image_box_overlap(a, b), [[50 / 150, 0.0, 4 / 100]])
+    assert np.allclose(image_box_overlap(a, b, 0), [[0.5, 0.0, 0.04]])  # over a's area
+    assert np.allclose(image_box_overlap(a, b, 1), [[0.5, 0.0, 1.0]])   # over b's area
+    assert image_box_overlap(a, np.zeros((0, 4))).shape == (1, 0)
+
+
+def test_box_overlaps_follow_the_devkit_conventions():
+    """BEV footprint rotated as in the devkit (heading (cos ry, -sin ry) in camera x-z); the 3D box
+    spans y-h..y.  Shapely (test-only) gives the exact polygon oracle for random pairs."""
+    shapely = pytest.importorskip("shapely.geometry")
+    gt = _annotation([obj("Car", [0, 0, 10, 10], loc=(1.0, 1.6, 20.0), dims=(1.5, 1.6, 4.0), ry=math.pi / 2)])
+    shifted = lambda **kw: _annotation([obj("Car", [0, 0, 10, 10], score=1.0, **kw)])  # noqa: E731
+    # ry = pi/2 heads along -z: half a length along z leaves 1/3 IoU, along x (w = 1.6 < 2) none
+    d = shifted(loc=(1.0, 1.6, 22.0), dims=(1.5, 1.6, 4.0), ry=math.pi / 2)
+    assert box_overlaps(gt, d, "bev")[0, 0] == pytest.approx(1 / 3)
+    assert box_overlaps(gt, d, "3d")[0, 0] == pytest.approx(1 / 3)
+    d = shifted(loc=(3.0, 1.6, 20.0), dims=(1.5, 1.6, 4.0), ry=math.pi / 2)
+    assert box_overlaps(gt, d, "bev")[0, 0] == 0.0
+    # half the height lower (y grows downwards): the same footprint, 1/3 3D IoU
+    d = shifted(loc=(1.0, 2.35, 20.0), dims=(1.5, 1.6, 4.0), ry=math.pi / 2)
+    assert box_overlaps(gt, d, "bev")[0, 0] == pytest.approx(1.0)
+    assert box_overlaps(gt, d, "3d")[0, 0] == pytest.approx(1 / 3)
+
+    def footprint(x, z, l, w, ry):  # evaluate_object.cpp, toPolygon
+        c, s = math.cos(ry), math.sin(ry)
+        pts = [(l / 2, w / 2), (l / 2, -w / 2), (-l / 2, -w / 2), (-l / 2, w / 2)]
+        return shapely.Polygon([(c * u + s * v + x, -s * u + c * v + z) for u, v in pts])
+
+    rng = np.random.default_rng(3)
+    n = 40
+    gts = [obj("Car", [0, 0, 10, 10], loc=(rng.uniform(-2, 2), rng.uniform(1, 2), rng.uniform(18, 22)),
+               dims=rng.uniform([1.2, 1.4, 3.0], [1.8, 2.0, 5.0]), ry=rng.uniform(-math.pi, math.pi))
+           for _ in range(n)]
+    gt = _annotation(gts)
+    dt = _annotation([dict(r, score=1.0) for r in gts[::-1]])
+    bev, iou3 = box_overlaps(gt, dt, "bev"), box_overlaps(gt, dt, "3d")
+    assert (bev > 0).sum() > n  # not only the identical pairs overlap
+    for j in range(n):
+        for i in range(n):
+            pg = footprint(gt["location"][i, 0], gt["location"][i, 2], gt["dimensions"][i, 2],
+                           gt["dimensions"][i, 1], gt["rotation_y"][i])
+            pd = footprint(dt["location"][j, 0], dt["location"][j, 2], dt["dimensions"][j, 2],
+                           dt["dimensions"][j, 1], dt["rotation_y"][j])
+            inter = pg.intersection(pd).area
+            assert bev[j, i] == pytest.approx(inter / (pg.area + pd.area - inter), abs=1e-9)
+            yg, yd, hg, hd = gt["location"][i, 1], dt["location"][j, 1], gt["dimensions"][i, 0], dt["dimensions"][j, 0]
+            vol = inter * max(0.0, min(yg, yd) - max(yg - hg, yd - hd))
+            union = pg.area * hg + pd.area * hd - vol
+            assert iou3[j, i] == pytest.approx(vol / union, abs=1e-9)
+
+
+def test_get_thresholds_one_per_recall_step():
+    assert get_thresholds([0.3, 0.9, 0.5], 3).tolist() == [0.9, 0.5, 0.3]  # few objects: every score
+    scores = np.linspace(1, 0, 400, endpoint=False)
+    t = get_thresholds(scores, 400)
+    assert len(t) == 41 and t[0] == scores[0] and t[-1] == scores[-1]
+    # the k-th threshold sits at recall ~k/40: index ~10 k - 1
+    idx = [int(np.flatnonzero(scores == v)[0]) for v in t]
+    assert all(abs(i - (10 * k - 1)) <= 1 for k, i in enumerate(idx) if 0 < k < 40)
+    # with fewer true positives than objects the recall never reaches 1
+    assert len(get_thresholds(scores[:200], 400)) == 21
+    assert len(get_thresholds([], 5)) == 0
+    with pytest.raises(ValueError, match="num_gt"):
+        get_thresholds([0.5], 0)
+
+
+def test_ground_truth_as_predictions_scores_100():
+    gt = simulate_gt(0, 80)
+    for cls in ("Car", "Pedestrian", "Cyclist"):
+        assert min(valid_counts(gt, cls).values()) >= 41, cls
+    assert_all(kitti_eval(gt, gt_as_predictions(gt)), 100.0)
+    rng = np.random.default_rng(1)
+    varied = [rng.uniform(0.05, 1.0, len(g["name"])) for g in gt]
+    assert_all(kitti_eval(gt, gt_as_predictions(gt, varied)), 100.0)
+
+
+@pytest.mark.parametrize("n, r40, r11", [(1, 0.0, 100 / 11), (10, 22.5, 300 / 11), (40, 97.5, 1000 / 11),
+                                         (41, 100.0, 100.0)])
+def test_fewer_than_41_objects_cap_perfect_ap(n, r40, r11):
+    """The devkit fills one recall slot per true positive: n <= 40 perfect detections give
+    R40 = (n - 1) / 40 and R11 = ceil(n / 4) / 11 (module docstring)."""
+    frames = [[car_row(100.0 * (i % 10), score=1.0 - i / 100) for i in range(k, min(k + 10, n))]
+              for k in range(0, n, 10)]
+    res = evaluate(frames, frames, ["Car"])
+    assert_all(res, r40, keys=("3d_r40", "bev_r40", "bbox_r40"))
+    assert_all(res, r11, keys=("3d_r11", "bev_r11", "bbox_r11"))
+
+
+def test_hand_built_tp_fp_tp():
+    """2 objects; detections TP (0.9), FP (0.8), TP (0.7).  Thresholds 0.9 and 0.7 (one per
+    true positive); precisions 1 and 2/3 in slots 0 and 1: R40 = (2/3)/40, R11 = 1/11."""
+    gt = [[car_row(0), car_row(300)]]
+    dt = [[car_row(0, 0.9), car_row(600, 0.8), car_row(300, 0.7)]]
+    res = evaluate(gt, dt, ["Car"])
+    assert_all(res, 100 * (2 / 3) / 40, keys=("3d_r40", "bev_r40", "bbox_r40"))
+    assert_all(res, 100 / 11, keys=("3d_r11", "bev_r11", "bbox_r11"))
+    # FP first: precision 1/2 then 2/3, interpolated to 2/3 in both slots
+    dt = [[car_row(600, 0.9), car_row(0, 0.8), car_row(300, 0.7)]]
+    res = evaluate(gt, dt, ["Car"])
+    assert_all(res, 100 * (2 / 3) / 40, keys=("3d_r40",))
+    assert_all(res, 100 * (2 / 3) / 11, keys=("3d_r11",))
+    # one of three objects found: its threshold sits in slot 0, which R40 excludes
+    res = evaluate([[car_row(0), car_row(300), car_row(600)]], [[car_row(0, 0.9)]], ["Car"])
+    assert_all(res, 0.0, keys=("3d_r40",))
+    assert_all(res, 100 / 11, keys=("3d_r11",))
+    # detections below the overlap threshold are false positives: 3D IoU of a box shifted by a
+    # quarter length (0.6) fails 0.7, but the 2D boxes coincide
+    shifted = car_row(300, 0.7)
+    shifted["location"] = (shifted["location"][0], 1.6, shifted["location"][2] + 3.88 / 4)
+    res = evaluate(gt, [[car_row(0, 0.9), car_row(600, 0.8), shifted]], ["Car"])
+    assert res["car"]["bbox_r11"]["easy"] == pytest.approx(100 / 11)
+    assert res["car"]["3d_r11"]["easy"] == pytest.approx(100 / 11)  # 1 TP of 2, precision 1 at slot 0
+    assert res["car"]["3d_r40"]["easy"] == 0.0
+
+
+BASE_GT = [car_row(0), car_row(300)]
+BASE_DT = [car_row(0, 0.9), car_row(600, 0.8), car_row(300, 0.7)]
+BASE_R40 = 100 * (2 / 3) / 40
+
+
+def test_neighbour_class_is_not_a_false_positive():
+    van = car_row(900, name="Van", dims=SIZES["Car"])  # a small van: the Car detection fits it
+    res = evaluate([BASE_GT + [van]], [BASE_DT + [car_row(900, 0.95)]], ["Car"])
+    assert_all(res, BASE_R40, keys=("3d_r40", "bev_r40", "bbox_r40"))
+    truck = car_row(900, name="Truck", dims=SIZES["Car"])  # not a neighbour: the detection is a false positive
+    res = evaluate([BASE_GT + [truck]], [BASE_DT + [car_row(900, 0.95)]], ["Car"])
+    assert res["car"]["3d_r40"]["easy"] < BASE_R40 - 0.1
+    # a detection named Van is not evaluated at all for Car, and a missed Van is no miss
+    res = evaluate([BASE_GT + [van]], [BASE_DT + [car_row(900, 0.95, name="Van")]], ["Car"])
+    assert_all(res, BASE_R40, keys=("3d_r40", "bev_r40", "bbox_r40"))
+    # Person_sitting for Pedestrian
+    def ped(u, s=None, name="Pedestrian"):
+        return obj(name, [u, 150.0, u + 30.0, 220.0], loc=(u / 20, 1.6, 12.0), dims=SIZES["Pedestrian"], score=s)
+
+    gt = [[ped(0), ped(300), ped(900, name="Person_sitting")]]
+    dt = [[ped(0, 0.9), ped(600, 0.8), ped(300, 0.7), ped(900, 0.95)]]
+    res = evaluate(gt, dt, ["Pedestrian"])
+    assert_all(res, BASE_R40, keys=("3d_r40", "bev_r40", "bbox_r40"))
+
+
+def test_detection_on_dontcare_is_ignored_in_2d():
+    dontcare = obj("DontCare", [880.0, 140.0, 1000.0, 220.0], loc=(-1000, -1000, -1000), dims=(-1, -1, -1),
+                   ry=-10, trunc=-1, occ=-1)
+    on_dc = car_row(900, 0.95)  # 2D box inside the DontCare region
+    res = evaluate([BASE_GT + [dontcare]], [BASE_DT + [on_dc]], ["Car"])
+    assert res["car"]["bbox_r40"] == pytest.approx({k: BASE_R40 for k in LEVELS})
+    # the devkit's DontCare test never fires for BEV / 3D boxes: there it is a false positive
+    assert res["car"]["3d_r40"]["easy"] < BASE_R40 - 0.1
+    # without the DontCare region it is a false positive in 2D as well
+    res = evaluate([BASE_GT], [BASE_DT + [on_dc]], ["Car"])
+    assert res["car"]["bbox_r40"]["easy"] < BASE_R40 - 0.1
+
+
+def test_too_hard_ground_truth_and_too_small_detections_are_ignored():
+    small = car_row(900, height=20.0)  # below 25 px: ignored at every level
+    occluded = car_row(1100, occ=2)    # hard only
+    res = evaluate([BASE_GT + [small, occluded]], [BASE_DT], ["Car"])
+    assert_all(res, BASE_R40, keys=("3d_r40", "bev_r40", "bbox_r40"))  # a miss changes no precision
+    # detected: the small box's detection is ignored (not a false positive); the occluded car's
+    # is matched to an ignored object at easy / moderate and a true positive at hard
+    res = evaluate([BASE_GT + [small, occluded]], [BASE_DT + [car_row(900, 0.95, height=20.0),
+                                                              car_row(1100, 0.85)]], ["Car"])
+    assert_all(res, BASE_R40, keys=("3d_r40", "bev_r40", "bbox_r40"), levels=("easy", "moderate"))
+    # hard: thresholds 0.9, 0.85, 0.7 with precisions 1, 1, 3/4
+    assert_all(res, 100 * (1 + 0.75) / 40, keys=("3d_r40", "bev_r40", "bbox_r40"), levels=("hard",))
+    # exactly 40 px is too small for easy (the devkit ignores height <= 40), fine for moderate
+    res = evaluate([[car_row(0, height=40.0)]], [[car_row(0, 0.9, height=40.0)]], ["Car"])
+    assert res["car"]["3d_r11"]["easy"] == 0.0
+    assert res["car"]["3d_r11"]["moderate"] == pytest.approx(100 / 11)
+    # a detection exactly 25 px tall counts (the devkit ignores detections below 25 px)
+    res = evaluate([[car_row(0, height=30.0)]], [[car_row(0, 0.9, height=25.0)]], ["Car"])
+    assert_all(res, 100 / 11, keys=("3d_r11", "bbox_r11"), levels=("moderate",))
+    res = evaluate([[car_row(0, height=30.0)]], [[car_row(0, 0.9, height=24.9)]], ["Car"])
+    assert_all(res, 0.0, levels=("moderate",))
+
+
+def test_low_detection_of_another_class_is_an_ignored_candidate():
+    """The devkit marks every detection below the minimum height as ignored, whatever its class:
+    a high-scored low Car box on a cyclist takes it in the first pass, so the cyclist's own
+    lower-scored detection yields no threshold (3D: R40 0 instead of 2.5)."""
+    def cyc(u, s=None, name="Cyclist", height=60.0):
+        return obj(name, [u, 150.0, u + 30.0, 150.0 + height], loc=(u / 20, 1.6, 12.0), dims=SIZES["Cyclist"],
+                   score=s)
+
+    gt = [[cyc(0), cyc(300)]]
+    dt = [[cyc(0, 0.9), cyc(300, 0.5)]]
+    assert_all(evaluate(gt, dt, ["Cyclist"]), 2.5, keys=("3d_r40", "bev_r40", "bbox_r40"))
+    res = evaluate(gt, [dt[0] + [cyc(300, 0.95, name="Car", height=20.0)]], ["Cyclist"])
+    assert_all(res, 0.0, keys=("3d_r40", "bev_r40"))
+    assert_all(res, 100 / 11, keys=("3d_r11", "bev_r11"))
+    assert_all(res, 2.5, keys=("bbox_r40",))  # its 2D box overlaps the cyclist's by only 1/3
+
+
+def test_vectorised_matches_literal_devkit_loops():
+    """Every class / metric / level on noisy simulated frames with tied scores, crowded 2D boxes,
+    duplicates, Vans called Cars, DontCare regions: equal to a loop-by-loop transcription."""
+    gt = simulate_gt(21, 24, per_frame=(6, 14), max_iou_2d=1.0)
+    dt = noisy_predictions(gt, 22, sigma=0.12, dup=0.2, fp_rate=2.0)
+    for d in dt:
+        d["score"] = np.round(d["score"], 1)  # ties
+    res = kitti_eval(gt, dt)
+    for cls, min_overlap in (("Car", 0.7), ("Pedestrian", 0.5), ("Cyclist", 0.5)):
+        for metric in ("bbox", "bev", "3d"):
+            for level in LEVELS:
+                r11, r40 = devkit_oracle(gt, dt, cls, metric, level, min_overlap)
+                assert res[cls.lower()][f"{metric}_r11"][level] == pytest.approx(r11, abs=1e-9)
+                assert res[cls.lower()][f"{metric}_r40"][level] == pytest.approx(r40, abs=1e-9)
+
+
+def test_ap_decreases_as_jitter_grows():
+    gt = simulate_gt(31, 60)
+    curves = {}
+    for sigma in (0.0, 0.05, 0.1, 0.2, 0.4, 0.8):
+        res = kitti_eval(gt, noisy_predictions(gt, 32, sigma=sigma, miss=0.0, fp_rate=0.0, van_as_car=0.0, dup=0.0,
+                                             wrong_class=0.0))
+        for cls in res:
+            for key in ("3d_r40", "bev_r40", "bbox_r40"):
+                curves.setdefault((cls, key), []).append(res[cls][key]["moderate"])
+    for (cls, key), ap in curves.items():
+        assert ap[0] == pytest.approx(100.0), (cls, key)
+        assert all(b <= a + 2.0 for a, b in zip(ap, ap[1:])), (cls, key, ap)
+        assert ap[-1] < ap[0] - 20, (cls, key, ap)
+    assert curves[("car", "3d_r40")][-1] < 5.0
+
+
+def test_bad_input_is_named():
+    gt = [_annotation([car_row(0)])]
+    with pytest.raises(ValueError, match="1 ground-truth frames but 2"):
+        kitti_eval(gt, [empty_annotation(), empty_annotation()])
+    with pytest.raises(ValueError, match="Tram"):
+        kitti_eval(gt, [empty_annotation()], classes=["Tram"])
+    bad = _annotation([car_row(0, 0.5)])
+    bad["score"][0] = np.nan
+    with pytest.raises(ValueError, match="frame 0: non-finite score"):
+        kitti_eval(gt, [bad])
+    del bad["score"]
+    with pytest.raises(ValueError, match="lacks score"):
+        kitti_eval(gt, [bad])
+    # empty frames and classes without any ground truth are fine (AP 0)
+    res = kitti_eval([empty_annotation()], [empty_annotation()])
+    assert_all(res, 0.0)
+
+
+def test_evaluate_folder(tmp_path):
+    gt = [_annotation(BASE_GT), _annotation([car_row(0)]), _annotation([])]
+    dt = [_annotation(BASE_DT), _annotation([car_row(0, 0.5)])]
+    write_folder(tmp_path / "label_2", gt, with_score=False)
+    write_folder(tmp_path / "pred", dt, with_score=True)  # no file for frame 2: no detections
+    res = evaluate_folder(tmp_path / "label_2", tmp_path / "pred")
+    assert res == kitti_eval(gt, dt + [empty_annotation()])
+    write_folder(tmp_path / "pred0", dt[:1], with_score=True)
+    assert evaluate_folder(tmp_path / "label_2", tmp_path / "pred0", frame_ids=[0]) == kitti_eval(gt[:1], dt[:1])
+    # the devkit's results/<name>/data/ layout
+    write_folder(tmp_path / "sub" / "data", dt, with_score=True)
+    assert evaluate_folder(tmp_path / "label_2", tmp_path / "sub") == res
+    # a result file for a frame that is not evaluated is an error naming it
+    with pytest.raises(ValueError, match="000001.txt"):
+        evaluate_folder(tmp_path / "label_2", tmp_path / "pred", frame_ids=["000000", "000002"])
+    (tmp_path / "pred" / "000042.txt").write_text("")
+    with pytest.raises(ValueError, match="000042.txt"):
+        evaluate_folder(tmp_path / "label_2", tmp_path / "pred")
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        evaluate_folder(tmp_path / "nowhere", tmp_path / "pred")
+    # result files need the score column
+    write_folder(tmp_path / "noscore", dt, with_score=False)
+    with pytest.raises(ValueError, match="16 columns"):
+        evaluate_folder(tmp_path / "label_2", tmp_path / "noscore")
+
+
+def test_cli_detect_eval_end_to_end(tmp_path, capsys):
+    from pointenet.cli.main import main
+
+    gt = simulate_gt(41, 12)
+    dt = noisy_predictions(gt, 42, sigma=0.1)
+    root = tmp_path / "kitti"
+    write_folder(root / "training" / "label_2", gt, with_score=False)
+    val = [f"{i:06d}" for i in range(0, 12, 2)]
+    (root / "ImageSets").mkdir()
+    (root / "ImageSets" / "val.txt").write_text("\n".join(val) + "\n")
+    pred = tmp_path / "pred"
+    write_folder(pred, dt, with_score=True)
+    for i in range(1, 12, 2):  # only the val frames' results
+        (pred / f"{i:06d}.txt").unlink()
+    argv = ["detect", "eval", "--data", f"kitti:{root}", "--predictions", str(pred), "--imageset", "val"]
+    assert main(argv + ["--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out == evaluate_folder(root / "training" / "label_2", pred, val)
+    assert set(out) == {"car", "pedestrian", "cyclist"} and list(out["car"]) == list(KEYS)
+    assert main(argv) == 0
+    table = capsys.readouterr().out
+    assert "6 frames" in table and "car" in table and f"{out['car']['3d_r40']['moderate']:.2f}" in table
+    # missing folders are named with the expected layout
+    assert main(["detect", "eval", "--data", f"kitti:{tmp_path}", "--predictions", str(pred)]) == 2
+    assert "training/label_2" in capsys.readouterr().err
+    assert main(argv[:-1] + ["test"]) == 2
+    assert "ImageSets/test.txt" in capsys.readouterr().err
+    assert main(["detect", "eval", "--data", f"modelnet40:{root}", "--predictions", str(pred)]) == 2
+    assert "kitti:ROOT" in capsys.readouterr().err
+
+
+# Reference numbers: the OpenPCDet ``kitti_object_eval_python`` evaluator (eval.py unchanged; its CUDA
+# rotated IoU replaced by a float64 shapely one, the devkit's double precision) run on exactly these
+# inputs, written as KITTI files (see docs/kitti-eval.md, "Cross-check").  Ours matched it to 0.0.
+REFERENCE_SETS = {
+    "small": lambda: (lambda gt: (gt, noisy_predictions(gt, 6, sigma=0.1)))(simulate_gt(5, 30)),
+    "stress": lambda: (lambda gt: (gt, noisy_predictions(gt, 14, sigma=0.1, dup=0.3, fp_rate=3.0, wrong_class=0.25,
+                                                         round_scores=1)))(
+        simulate_gt(13, 40, per_frame=(8, 18), max_iou_2d=1.0)),
+    "sim": lambda: (lambda gt: (gt, noisy_predictions(gt, 12, sigma=0.15)))(simulate_gt(11, 200, max_iou_2d=1.0)),
+}
+REFERENCE_AP = {
+    "small": {
+        ("car", "3d_r40"): (41.4702225585, 59.5795964429, 59.1212008076),
+        ("car", "bev_r40"): (41.6249982291, 62.2388990484, 61.7596563649),
+        ("car", "bbox_r40"): (42.7953869048, 64.6960815881, 62.4950659015),
+        ("car", "3d_r11"): (41.2861534796, 61.8245375099, 56.1474745451),
+        ("car", "bev_r11"): (41.3996847218, 62.8060907276, 63.341699996),
+        ("car", "bbox_r11"): (42.4810606061, 63.4227372744, 64.0464137506),
+        ("pedestrian", "3d_r40"): (13.1433823529, 53.2790767371, 52.9461131676),
+        ("pedestrian", "bev_r40"): (13.3695652174, 55.2591767707, 53.3830243676),
+        ("pedestrian", "bbox_r40"): (23.9552125198, 67.1663143149, 65.0839693956),
+        ("pedestrian", "3d_r11"): (17.5356506239, 54.7351985592, 54.6826960189),
+        ("pedestrian", "bev_r11"): (17.7865612648, 55.1289695479, 55.0201439843),
+        ("pedestrian", "bbox_r11"): (27.419149478, 68.3219919973, 67.7629659854),
+        ("cyclist", "3d_r40"): (27.125205051, 54.7384193984, 55.0905283105),
+        ("cyclist", "bev_r40"): (27.125205051, 57.4799860221, 58.0118924628),
+        ("cyclist", "bbox_r40"): (39.1827956989, 72.0085152944, 72.1727289241),
+        ("cyclist", "3d_r11"): (31.8251640832, 55.5529398831, 55.8674074464),
+        ("cyclist", "bev_r11"): (31.8251640832, 56.6622671265, 57.0484439803),
+        ("cyclist", "bbox_r11"): (41.7790811339, 69.3113391984, 69.3355751391),
+    },
+    "stress": {
+        ("car", "3d_r40"): (37.2262449272, 40.4128434526, 42.7392851604),
+        ("car", "bev_r40"): (39.3443065171, 40.792441586, 43.1042222068),
+        ("car", "bbox_r40"): (39.7925282603, 42.5910447979, 45.0087864379),
+        ("car", "3d_r11"): (38.5229714187, 41.0648516943, 42.8939842486),
+        ("car", "bev_r11"): (43.6644892467, 41.3604276404, 43.1674454312),
+        ("car", "bbox_r11"): (44.0866481189, 46.5964069653, 48.71549834),
+        ("pedestrian", "3d_r40"): (17.6385267275, 30.1396476224, 31.4963228024),
+        ("pedestrian", "bev_r40"): (19.2094017094, 32.4387258805, 33.5174804442),
+        ("pedestrian", "bbox_r40"): (26.9400507508, 41.8380129014, 43.1167921867),
+        ("pedestrian", "3d_r11"): (18.9344553751, 32.7675459853, 33.9793421873),
+        ("pedestrian", "bev_r11"): (20.0077700078, 34.1243463991, 35.1887496767),
+        ("pedestrian", "bbox_r11"): (28.2705994968, 42.8372020715, 44.0818044891),
+        ("cyclist", "3d_r40"): (22.0949810606, 34.1658341273, 36.5620695021),
+        ("cyclist", "bev_r40"): (22.1212121212, 34.1727454353, 36.7218083378),
+        ("cyclist", "bbox_r40"): (27.4168346774, 38.9018723434, 41.6386000459),
+        ("cyclist", "3d_r11"): (22.1590909091, 36.9173306708, 39.1468716119),
+        ("cyclist", "bev_r11"): (22.1763085399, 36.9424627, 39.3108922005),
+        ("cyclist", "bbox_r11"): (27.8103616813, 38.9351155174, 41.9232513606),
+    },
+    "sim": {
+        ("car", "3d_r40"): (24.3350104943, 37.4625664156, 39.6073773616),
+        ("car", "bbox_r11"): (45.8251402847, 57.4114096123, 66.1238722415),
+        ("pedestrian", "bev_r40"): (20.1888378902, 21.080661139, 24.7773160087),
+        ("cyclist", "3d_r40"): (21.7425338335, 30.5084739204, 33.7202318054),
+        ("cyclist", "3d_r11"): (25.1682518575, 33.071052485, 35.5712251678),
+    },
+    "real": {
+        ("car", "3d_r40"): (0.0, 1.8333333333, 1.8333333333),
+        ("car", "3d_r11"): (9.0909090909, 9.0909090909, 9.0909090909),
+        ("pedestrian", "bbox_r11"): (9.0909090909, 4.5454545455, 4.5454545455),
+    },
+}
+
+
+def _evaluate_as_files(tmp_path, gt, dt, ids=None):
+    ids = ids or [f"{i:06d}" for i in range(len(gt))]
+    (tmp_path / "label_2").mkdir()
+    (tmp_path / "pred").mkdir()
+    for i, g, d in zip(ids, gt, dt):
+        write_label(tmp_path / "label_2" / f"{i}.txt", g, with_score=False)
+        write_label(tmp_path / "pred" / f"{i}.txt", d, with_score=True)
+    return evaluate_folder(tmp_path / "label_2", tmp_path / "pred")
+
+
+@pytest.mark.parametrize("name", ["small", "stress", "sim"])
+def test_matches_reference_evaluator(name, tmp_path):
+    gt, dt = REFERENCE_SETS[name]()
+    res = _evaluate_as_files(tmp_path, gt, dt)
+    for (cls, key), values in REFERENCE_AP[name].items():
+        assert tuple(res[cls][key][lv] for lv in LEVELS) == pytest.approx(values, abs=1e-8), (cls, key)
+
+
+def test_matches_reference_evaluator_on_real_frames(tmp_path):
+    from pointenet.data.kitti_label import read_label
+
+    label_dir = SHARED_KITTI / "training" / "label_2"
+    if not label_dir.is_dir():
+        pytest.skip("../shared/data/kitti is absent")
+    ids = sorted(p.stem for p in label_dir.glob("*.txt"))
+    gt = [read_label(label_dir / f"{i}.txt") for i in ids]
+    res = _evaluate_as_files(tmp_path, gt, noisy_predictions(gt, 7, sigma=0.05), ids)
+    for (cls, key), values in REFERENCE_AP["real"].items():
+        assert tuple(res[cls][key][lv] for lv in LEVELS) == pytest.approx(values, abs=1e-8), (cls, key)

@@ -43,7 +43,7 @@ PathLike = Union[str, os.PathLike]
 
 CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc",
            "DontCare")
-# Official KITTI difficulty levels: minimum 2D box height (px), maximum occlusion level,
+# Official KITTI difficulty levels: 2D box height (px) that must be exceeded, maximum occlusion level,
 # maximum truncation.  A level includes every object that meets its thresholds (hard ⊇ moderate ⊇ easy).
 DIFFICULTIES = {"easy": (40.0, 0, 0.15), "moderate": (25.0, 1, 0.30), "hard": (25.0, 2, 0.50)}
 
@@ -123,14 +123,15 @@ def write_label(path: PathLike, ann: Dict[str, np.ndarray], with_score: bool = T
 def difficulty(ann: Dict[str, np.ndarray]) -> np.ndarray:
     """Hardest-first difficulty of each object: 0 easy, 1 moderate, 2 hard, -1 none of them.
 
-    An object is *easy* when its 2D box is >= 40 px tall, it is fully visible (occlusion 0) and
-    truncated <= 0.15; *moderate*: >= 25 px, occlusion <= 1, truncation <= 0.30; *hard*: >= 25 px,
-    occlusion <= 2, truncation <= 0.50.  The value returned is the easiest level the object meets; DontCare regions get -1.
+    An object is *easy* when its 2D box is taller than 40 px, it is fully visible (occlusion 0)
+    and truncated <= 0.15; *moderate*: taller than 25 px, occlusion <= 1, truncation <= 0.30;
+    *hard*: taller than 25 px, occlusion <= 2, truncation <= 0.50.  (The devkit ignores a box
+    exactly 40 / 25 px tall, so the height test is strict, as there.)  The value returned is the easiest level the object meets; DontCare regions get -1.
     """
     height = ann["bbox"][:, 3] - ann["bbox"][:, 1]
     out = np.full(len(height), -1, dtype=np.int64)
     for level, (min_h, max_occ, max_trunc) in reversed(list(enumerate(DIFFICULTIES.values()))):
-        ok = (height >= min_h) & (ann["occluded"] <= max_occ) & (ann["truncated"] <= max_trunc)
+        ok = (height > min_h) & (ann["occluded"] <= max_occ) & (ann["truncated"] <= max_trunc)
         out[ok] = level
     out[ann["name"] == "DontCare"] = -1
     return out

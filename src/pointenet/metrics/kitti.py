@@ -17,7 +17,10 @@ overlap is *strictly greater* than 0.7 (Car) or 0.5 (Pedestrian, Cyclist), for a
   occlusion or truncation above the level's maximum, or 2D height ``<=`` the minimum
   (40 / 25 / 25 px; the devkit ignores a box exactly 40 px tall for *easy*);
 * detections whose 2D box is *lower* than the level's minimum height -- in **all** metrics, so
-  result files must carry the projected 2D box even for 3D evaluation;
+  result files must carry the projected 2D box even for 3D evaluation.  The devkit flags such a
+  detection as ignored *whatever its class*, so a low detection of another class that overlaps
+  an object can still be matched to it (the object is then neither found nor missed, and a
+  lower-scored detection of the right class may lose it); reproduced here;
 * in the ``bbox`` metric only, detections that overlap a ``DontCare`` region by more than the
   class's minimum overlap, measured as intersection over the *detection's* area.  (The devkit
   runs the same test with the BEV / 3D overlap, but DontCare rows have no 3D box -- location
@@ -64,10 +67,12 @@ import numpy as np
 
 from ..data.kitti_label import DIFFICULTIES, empty_annotation, read_label
 
-__all__ = ["MIN_OVERLAP", "METRICS", "N_SAMPLE_PTS", "image_box_overlap", "box_overlaps",
+__all__ = ["MIN_OVERLAP", "NEIGHBOURS", "METRICS", "N_SAMPLE_PTS", "image_box_overlap", "box_overlaps",
            "get_thresholds", "kitti_eval", "evaluate_folder", "format_table"]
 
 PathLike = Union[str, os.PathLike]
+#: ``{class: {"3d_r40": {"easy": AP, "moderate": AP, "hard": AP}, ...}}``, AP in percent.
+APResult = Dict[str, Dict[str, Dict[str, float]]]
 
 #: Minimum overlap (strictly exceeded) for a match, the same for the bbox, bev and 3d metrics.
 #: Car / Pedestrian / Cyclist are the devkit's; Van / Person_sitting / Truck those of the python port.
@@ -82,6 +87,7 @@ _KEY_ORDER = ("3d_r40", "bev_r40", "bbox_r40", "3d_r11", "bev_r11", "bbox_r11")
 _NO_DETECTION = -10000000.0  # the devkit's sentinel score: a detection must score above it
 _GT_KEYS = ("name", "truncated", "occluded", "bbox", "dimensions", "location", "rotation_y")
 _DT_KEYS = ("name", "bbox", "dimensions", "location", "rotation_y", "score")
+_MAX_MIN_HEIGHT = max(v[0] for v in DIFFICULTIES.values())
 _CHUNK_ELEMS = 1 << 21  # frames are processed in padded chunks of about this many [F, T, D] cells
 
 
@@ -119,22 +125,64 @@ def image_box_overlap(boxes: np.ndarray, query: np.ndarray, criterion: int = -1)
         return np.where(hit, inter / np.where(hit, denom, 1.0), 0.0)
 
 
-def _bev_boxes(ann: Dict[str, np.ndarray]) -> np.ndarray:
-    """``[N, 5]`` (x, z, l, w, -ry): the devkit's footprint polygon, as a standard rotated box.
-
-    The devkit rotates the corners ``(±l/2, ±w/2)`` by ``[[cos ry, sin ry], [-sin ry, cos ry]]``
-    in the camera ``(x, z)`` plane, i.e. by the counter-clockwise angle ``-ry``.
-    """
-    loc, dim = ann["location"], ann["dimensions"]  # dimensions: h, w, l
-    return np.stack([loc[:, 0], loc[:, 2], dim[:, 2], dim[:, 1], -ann["rotation_y"]], axis=1)
-
-
 def _boxes_3d(ann: Dict[str, np.ndarray]) -> np.ndarray:
-    """``[N, 7]`` (x, z, up, l, w, h, -ry) with ``up = -y_cam`` vertical; the box spans y-h..y."""
-    loc, dim = ann["location"], ann["dimensions"]
+    """``[N, 7]`` (x, z, up, l, w, h, -ry) of KITTI camera-frame boxes, z-up for :mod:`~pointenet.ops.boxes`.
+
+    BEV plane = camera ``(x, z)``; ``up = -y_cam + h/2`` is the centre height (the box spans
+    ``y - h .. y``).  The devkit rotates the footprint corners ``(±l/2, ±w/2)`` by
+    ``[[cos ry, sin ry], [-sin ry, cos ry]]``, a counter-clockwise rotation by ``-ry`` in the
+    ``(x, z)`` plane, hence the yaw ``-ry``.  Columns 0, 1, 3, 4, 6 are the BEV box.
+    """
+    loc = np.asarray(ann["location"], dtype=np.float64).reshape(-1, 3)
+    dim = np.asarray(ann["dimensions"], dtype=np.float64).reshape(-1, 3)  # h, w, l
+    ry = np.asarray(ann["rotation_y"], dtype=np.float64).reshape(-1)
     h = dim[:, 0]
-    return np.stack([loc[:, 0], loc[:, 2], -loc[:, 1] + h / 2, dim[:, 2], dim[:, 1], h,
-                     -ann["rotation_y"]], axis=1)
+    return np.stack([loc[:, 0], loc[:, 2], -loc[:, 1] + h / 2, dim[:, 2], dim[:, 1], h, -ry], axis=1)
+
+
+def _pair_overlaps(d_box2d: np.ndarray, g_box2d: np.ndarray, d_box3d: np.ndarray, g_box3d: np.ndarray,
+                   metric: str) -> np.ndarray:
+    """Overlap of row-wise pairs (detection ``k``, ground truth ``k``) -> ``[P]`` float64.
+
+    2D: image IoU.  BEV / 3D: exact rotated IoU (:mod:`pointenet.ops.boxes`, float64), computed
+    only for pairs whose bounding circles intersect (the others are 0 exactly) and for boxes
+    with non-negative sizes (DontCare rows, sizes -1, overlap nothing, as in the devkit).
+    """
+    p = len(d_box2d)
+    if metric == "bbox":
+        a, b = d_box2d, g_box2d
+        iw = np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0])
+        ih = np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1])
+        hit = (iw > 0) & (ih > 0)
+        inter = np.where(hit, iw * ih, 0.0)
+        union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(hit, inter / np.where(hit, union, 1.0), 0.0)
+    if metric not in ("bev", "3d"):
+        raise ValueError(f"unknown metric {metric!r}; expected one of {', '.join(METRICS)}")
+    out = np.zeros(p)
+    radius = lambda b: np.hypot(b[:, 3], b[:, 4]) / 2  # noqa: E731
+    near = ((d_box3d[:, 3:6] >= 0).all(1) & (g_box3d[:, 3:6] >= 0).all(1)
+            & (np.hypot(d_box3d[:, 0] - g_box3d[:, 0], d_box3d[:, 1] - g_box3d[:, 1])
+               < radius(d_box3d) + radius(g_box3d) + 1e-6))
+    k = np.flatnonzero(near)
+    if len(k) == 0:
+        return out
+    import torch
+
+    from ..ops import boxes as box_ops
+
+    a = torch.from_numpy(np.ascontiguousarray(d_box3d[k]))
+    b = torch.from_numpy(np.ascontiguousarray(g_box3d[k]))
+    name = "bev_iou" if metric == "bev" else "iou_3d"
+    aligned = getattr(box_ops, name + "_aligned", None)
+    if aligned is not None:
+        iou = aligned(a, b)
+    else:  # the diagonal of the pairwise matrix, in blocks
+        full = getattr(box_ops, name)
+        iou = torch.cat([full(a[s:s + 256], b[s:s + 256]).diagonal() for s in range(0, len(k), 256)])
+    out[k] = iou.detach().cpu().numpy()
+    return out
 
 
 def box_overlaps(gt: Dict[str, np.ndarray], dt: Dict[str, np.ndarray], metric: str) -> np.ndarray:
@@ -143,29 +191,19 @@ def box_overlaps(gt: Dict[str, np.ndarray], dt: Dict[str, np.ndarray], metric: s
     Args:
         gt, dt: annotation dicts (see :mod:`pointenet.data.kitti_label`), ``G`` and ``D`` rows.
         metric: ``"bbox"`` (2D IoU), ``"bev"`` (rotated IoU in the camera x-z plane) or
-            ``"3d"`` (3D IoU).
+            ``"3d"`` (3D IoU; the box spans ``y - h .. y``).
 
     Returns:
-        ``[D, G]`` float64 numpy array (detections are rows, as in the devkit).
+        ``[D, G]`` float64 numpy array (detections are rows, as in the devkit); rows without a
+        3D box (DontCare, sizes -1) have BEV / 3D overlap 0.
     """
-    if metric == "bbox":
-        return image_box_overlap(dt["bbox"], gt["bbox"], -1)
-    if metric not in ("bev", "3d"):
-        raise ValueError(f"unknown metric {metric!r}; expected one of {', '.join(METRICS)}")
     d, g = len(dt["name"]), len(gt["name"])
-    if d == 0 or g == 0:
-        return np.zeros((d, g))
-    import torch
-
-    from ..ops.boxes import bev_iou, iou_3d
-
-    if metric == "bev":
-        a, b, fn = _bev_boxes(dt), _bev_boxes(gt), bev_iou
-    else:
-        a, b, fn = _boxes_3d(dt), _boxes_3d(gt), iou_3d
-    out = fn(torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64)),
-             torch.from_numpy(np.ascontiguousarray(b, dtype=np.float64)))
-    return out.detach().cpu().numpy().astype(np.float64, copy=False)
+    jj, ii = np.meshgrid(np.arange(d), np.arange(g), indexing="ij")
+    jj, ii = jj.ravel(), ii.ravel()
+    d2 = np.asarray(dt["bbox"], dtype=np.float64).reshape(-1, 4)
+    g2 = np.asarray(gt["bbox"], dtype=np.float64).reshape(-1, 4)
+    d3, g3 = _boxes_3d(dt), _boxes_3d(gt)
+    return _pair_overlaps(d2[jj], g2[ii], d3[jj], g3[ii], metric).reshape(d, g)
 
 
 # ------------------------------------------------------------------------------------ thresholds
@@ -182,6 +220,8 @@ def get_thresholds(scores: Sequence[float], num_gt: int, num_sample_pts: int = N
     Returns:
         float64 array of at most ``num_sample_pts`` thresholds, descending.
     """
+    if num_gt < 1:
+        raise ValueError(f"num_gt must be >= 1, got {num_gt}")
     s = np.sort(np.asarray(scores, dtype=np.float64).ravel())[::-1]
     n = len(s)
     if n == 0:
@@ -215,7 +255,11 @@ class _Frame:
         dname = np.array([str(n).lower() for n in dt["name"]], dtype=object)
         wanted = set(classes) | {NEIGHBOURS[c] for c in classes if c in NEIGHBOURS}
         gi = np.flatnonzero([n in wanted for n in gname])
-        di = np.flatnonzero([n in classes for n in dname])
+        dbox_all = np.asarray(dt["bbox"], dtype=np.float64).reshape(-1, 4)
+        # the devkit flags *every* detection lower than the level's minimum height as ignored
+        # (not only those of the evaluated class): it may still be matched to an object
+        small = np.abs(dbox_all[:, 3] - dbox_all[:, 1]) < _MAX_MIN_HEIGHT
+        di = np.flatnonzero([n in classes or sm for n, sm in zip(dname, small)])
         if not np.all(np.isfinite(np.asarray(dt["score"], dtype=np.float64))):
             raise ValueError(f"detections of frame {index}: non-finite score")
         gsub = {k: np.asarray(gt[k])[gi] for k in _GT_KEYS}
@@ -232,16 +276,40 @@ class _Frame:
         self.g_trunc = np.asarray(gsub["truncated"], dtype=np.float64)
         self.d_height = np.abs(dbox[:, 3] - dbox[:, 1])
         self.d_score = np.asarray(dsub["score"], dtype=np.float64)
-        for ann in (gsub, dsub):
-            for k in ("dimensions", "location"):
-                ann[k] = np.asarray(ann[k], dtype=np.float64).reshape(-1, 3)
-            ann["rotation_y"] = np.asarray(ann["rotation_y"], dtype=np.float64).reshape(-1)
-            ann["bbox"] = np.asarray(ann["bbox"], dtype=np.float64).reshape(-1, 4)
-        self.overlaps = {m: box_overlaps(gsub, dsub, m) for m in METRICS}
+        self.g_box2d, self.d_box2d = gbox, dbox
+        self.g_box3d, self.d_box3d = _boxes_3d(gsub), _boxes_3d(dsub)
+        self.overlaps: Dict[str, np.ndarray] = {}  # metric -> [D, G], filled by _fill_overlaps
         dc = np.asarray(gt["bbox"], dtype=np.float64).reshape(-1, 4)[gname == "dontcare"]
         # largest share of each detection's 2D box covered by one DontCare region
         self.dc_cover = (image_box_overlap(dbox, dc, 0).max(axis=1) if len(dc)
                          else np.zeros(len(dbox)))
+
+
+def _fill_overlaps(frames: List[_Frame]) -> None:
+    """Every frame's ``[D, G]`` overlaps, computed at once for the pairs that can ever match.
+
+    A detection of class ``c`` can only be matched to ground truth of ``c`` or its neighbour, a
+    detection of any class lower than 40 px to any object (as an ignored detection); other pairs
+    keep overlap 0 (they are never looked at).
+    """
+    pairs, d2, g2, d3, g3 = [], [np.zeros((0, 4))], [np.zeros((0, 4))], [np.zeros((0, 7))], [np.zeros((0, 7))]
+    for fr in frames:
+        partner = np.array([NEIGHBOURS.get(n, "") for n in fr.dname], dtype=object)
+        ok = ((fr.dname[:, None] == fr.gname[None, :]) | (partner[:, None] == fr.gname[None, :])
+              | (fr.d_height < _MAX_MIN_HEIGHT)[:, None])
+        jj, ii = np.nonzero(ok.reshape(len(fr.dname), len(fr.gname)))
+        pairs.append((jj, ii))
+        d2.append(fr.d_box2d[jj])
+        g2.append(fr.g_box2d[ii])
+        d3.append(fr.d_box3d[jj])
+        g3.append(fr.g_box3d[ii])
+    d2, g2, d3, g3 = (np.concatenate(x) for x in (d2, g2, d3, g3))
+    cuts = np.cumsum([len(jj) for jj, _ in pairs])[:-1]
+    for m in METRICS:
+        for fr, (jj, ii), ov in zip(frames, pairs, np.split(_pair_overlaps(d2, g2, d3, g3, m), cuts)):
+            dense = np.zeros((len(fr.dname), len(fr.gname)))
+            dense[jj, ii] = ov
+            fr.overlaps[m] = dense
 
 
 def _check(ann, keys, what) -> None:
@@ -260,11 +328,12 @@ class _Chunk:
     """Frames padded to common sizes: detections ``[F, D]``, ground truth ``[F, G]``."""
 
     def __init__(self, frames: List[_Frame], gsel: List[np.ndarray], gcls: List[np.ndarray],
-                 dsel: List[np.ndarray]):
+                 dsel: List[np.ndarray], dcls: List[np.ndarray]):
         f = len(frames)
         self.D = d = max((len(s) for s in dsel), default=0)
         self.G = g = max((len(s) for s in gsel), default=0)
         self.d_valid = np.zeros((f, d), bool)
+        self.d_class = np.zeros((f, d), bool)  # named as the evaluated class
         self.score = np.full((f, d), -np.inf)
         self.d_height = np.zeros((f, d))
         self.dc_cover = np.zeros((f, d))
@@ -274,9 +343,10 @@ class _Chunk:
         self.g_occ = np.zeros((f, g))
         self.g_trunc = np.zeros((f, g))
         self.overlaps = {m: np.zeros((f, d, g)) for m in METRICS}
-        for r, (fr, gs, gc, ds) in enumerate(zip(frames, gsel, gcls, dsel)):
+        for r, (fr, gs, gc, ds, dc) in enumerate(zip(frames, gsel, gcls, dsel, dcls)):
             nd, ng = len(ds), len(gs)
             self.d_valid[r, :nd] = True
+            self.d_class[r, :nd] = dc
             self.score[r, :nd] = fr.d_score[ds]
             self.d_height[r, :nd] = fr.d_height[ds]
             self.dc_cover[r, :nd] = fr.dc_cover[ds]
@@ -292,14 +362,17 @@ class _Chunk:
 def _chunks(frames: List[_Frame], cls: str) -> List[_Chunk]:
     """The frames' detections and ground truth of ``cls`` (and its neighbour), in padded chunks."""
     neighbour = NEIGHBOURS.get(cls)
-    gsel, gcls, dsel = [], [], []
+    gsel, gcls, dsel, dcls = [], [], [], []
     for fr in frames:
         is_cls = fr.gname == cls
         is_nb = (fr.gname == neighbour) if neighbour else np.zeros(len(fr.gname), bool)
         gs = np.flatnonzero(is_cls | is_nb)  # file order kept: the greedy matching depends on it
         gsel.append(gs)
         gcls.append(is_cls[gs].astype(np.int64))
-        dsel.append(np.flatnonzero(fr.dname == cls))
+        is_cls = fr.dname == cls
+        ds = np.flatnonzero(is_cls | (fr.d_height < _MAX_MIN_HEIGHT))
+        dsel.append(ds)
+        dcls.append(is_cls[ds])
     order = sorted(range(len(frames)), key=lambda i: len(dsel[i]))
     out, start = [], 0
     while start < len(order):
@@ -311,17 +384,18 @@ def _chunks(frames: List[_Frame], cls: str) -> List[_Chunk]:
             d_max, stop = d_new, stop + 1
         idx = order[start:stop]
         out.append(_Chunk([frames[i] for i in idx], [gsel[i] for i in idx], [gcls[i] for i in idx],
-                          [dsel[i] for i in idx]))
+                          [dsel[i] for i in idx], [dcls[i] for i in idx]))
         start = stop
     return out
 
 
 def _ignore_flags(ch: _Chunk, difficulty: str):
-    """Devkit ``cleanData``: ``ignored_gt`` 0 (valid) / 1 (ignored), ``ignored_det`` 0 / 1."""
+    """Devkit ``cleanData``: ``ignored_gt`` 0 (valid) / 1 (ignored); ``ignored_det`` 1 for any
+    detection lower than the minimum height, else 0 for the class and -1 (not evaluated)."""
     min_h, max_occ, max_trunc = DIFFICULTIES[difficulty]
     too_hard = (ch.g_occ > max_occ) | (ch.g_trunc > max_trunc) | (ch.g_height <= min_h)
     ig_gt = np.where((ch.g_class == 1) & ~too_hard, 0, 1)
-    ig_det = np.where(ch.d_height < min_h, 1, 0)
+    ig_det = np.where(ch.d_height < min_h, 1, np.where(ch.d_class, 0, -1))
     return ig_gt, ig_det
 
 
@@ -330,7 +404,7 @@ def _first_pass(ch: _Chunk, cand: np.ndarray, ig_gt: np.ndarray, ig_det: np.ndar
     f = cand.shape[0]
     rows = np.arange(f)
     assigned = np.zeros((f, ch.D), bool)
-    live = ch.score > _NO_DETECTION
+    live = (ch.score > _NO_DETECTION) & (ig_det != -1)
     found_scores = []
     for g in range(ch.G):
         c = cand[:, :, g] & ~assigned & live
@@ -351,7 +425,7 @@ def _second_pass(ch: _Chunk, cand: np.ndarray, overlaps: np.ndarray, ig_gt: np.n
     if ch.D == 0:
         fn += int(valid_gt.sum())
         return tp, fp, fn
-    active = ch.d_valid[:, None, :] & (ch.score[:, None, :] >= thresholds[None, :, None])
+    active = (ch.d_valid & (ig_det != -1))[:, None, :] & (ch.score[:, None, :] >= thresholds[None, :, None])
     assigned = np.zeros_like(active)
     det0 = (ig_det == 0)[:, None, :]
     det1 = (ig_det == 1)[:, None, :]
@@ -380,6 +454,9 @@ def _second_pass(ch: _Chunk, cand: np.ndarray, overlaps: np.ndarray, ig_gt: np.n
 
 
 def _average_precision(tp: np.ndarray, fp: np.ndarray) -> Dict[str, float]:
+    """AP R11 and R40 (percent) from the counts at each threshold.  A threshold with neither a
+    true nor a false positive (possible only in contrived cases) gets precision 0, where the
+    devkit would divide 0 by 0."""
     prec = np.zeros(N_SAMPLE_PTS)
     n = min(len(tp), N_SAMPLE_PTS)
     denom = (tp + fp)[:n]
@@ -402,7 +479,7 @@ def _canonical_class(name: str) -> str:
 
 
 def kitti_eval(gt_annos: Sequence[Dict[str, np.ndarray]], dt_annos: Sequence[Dict[str, np.ndarray]],
-               classes: Iterable[str] = ("Car", "Pedestrian", "Cyclist")) -> Dict[str, Dict[str, Dict[str, float]]]:
+               classes: Iterable[str] = ("Car", "Pedestrian", "Cyclist")) -> APResult:
     """KITTI AP of detections against ground truth, frame by frame (devkit semantics, see module doc).
 
     Args:
@@ -430,7 +507,8 @@ def kitti_eval(gt_annos: Sequence[Dict[str, np.ndarray]], dt_annos: Sequence[Dic
     if not names:
         raise ValueError("no class to evaluate")
     frames = [_Frame(i, gt, dt, names) for i, (gt, dt) in enumerate(zip(gt_annos, dt_annos))]
-    result: Dict[str, Dict[str, Dict[str, float]]] = {}
+    _fill_overlaps(frames)
+    result: APResult = {}
     for cls in names:
         min_ov = next(v for k, v in MIN_OVERLAP.items() if k.lower() == cls)
         chunks = _chunks(frames, cls)
@@ -474,7 +552,7 @@ def _frame_id(f) -> str:
 
 
 def evaluate_folder(label_dir: PathLike, result_dir: PathLike, frame_ids: Optional[Iterable] = None,
-                    classes: Iterable[str] = ("Car", "Pedestrian", "Cyclist")) -> Dict[str, Dict[str, Dict[str, float]]]:
+                    classes: Iterable[str] = ("Car", "Pedestrian", "Cyclist")) -> APResult:
     """KITTI AP of a folder of result files against a folder of label files.
 
     Args:
@@ -522,7 +600,7 @@ def evaluate_folder(label_dir: PathLike, result_dir: PathLike, frame_ids: Option
     return kitti_eval(gt, dt, classes)
 
 
-def format_table(result: Dict[str, Dict[str, Dict[str, float]]]) -> str:
+def format_table(result: APResult) -> str:
     """A readable table of a :func:`kitti_eval` result: one line per class and metric."""
     lines = [f"{'class':<15}{'metric':<10}{'easy':>9}{'moderate':>10}{'hard':>9}"]
     for cls, per in result.items():
