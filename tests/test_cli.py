@@ -133,7 +133,8 @@ def test_partseg_train_eval_predict_on_synthetic_parts(capsys, tmp_path):
 def test_point_nn_baseline_through_train_and_eval(capsys, tmp_path):
     out = tmp_path / "pnn"
     overrides = ["model.num_points=128", "data.num_points=128", "model.num_stages=3", "model.k=8",
-                 "model.embed_dim=12", "data.train_size=96", "data.val_size=24", "data.test_size=48"]
+                 "model.embed_dim=12", "data.train_size=96", "data.val_size=24", "data.test_size=48",
+                 "train.gamma_grid=null"]  # 24 validation shapes are too few to choose gamma on
     code, text, err = run(capsys, "train", "--preset", "pointnn-synthetic", "--out", str(out), "--no-progress",
                           "--json", *overrides)
     metrics = json.loads(text.strip().splitlines()[-1])

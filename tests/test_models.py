@@ -117,6 +117,26 @@ def test_point_nn_is_training_free_and_classifies():
     assert acc > 3 / 12  # chance is 1/12
 
 
+def test_point_nn_gamma_selection_and_integration_oracle():
+    """Label integration equals exp(-gamma (1 - cos)) @ onehot up to a per-row factor, and
+    select_gamma picks the grid value whose accuracy a brute-force loop finds best."""
+    torch.manual_seed(0)
+    model = create_model("point-nn", num_classes=3, embed_dim=24, num_stages=3, k=16)
+    mem, lab = torch.randn(30, 8), torch.randint(0, 3, (30,))
+    model.memorize(mem, lab)
+    q, ql = torch.randn(20, 8), torch.randint(0, 3, (20,))
+    cos = torch.nn.functional.normalize(q, dim=-1) @ torch.nn.functional.normalize(mem, dim=-1).T
+    grid = [0.5, 3.0, 30.0, 300.0]
+    accs = []
+    for g in grid:
+        want = torch.exp(-g * (1 - cos.double())) @ torch.nn.functional.one_hot(lab, 3).double()
+        got = model.integrate(q, g).double()
+        assert torch.allclose(got / got.sum(-1, keepdim=True), want / want.sum(-1, keepdim=True), atol=1e-4)
+        accs.append(float((want.argmax(-1) == ql).double().mean()))
+    assert model.select_gamma(q, ql, grid) == grid[accs.index(max(accs))] == model.gamma
+    assert model.integrate(q, 1e6).isfinite().all() and (model.integrate(q, 1e6).amax(-1) >= 1).all()
+
+
 @pytest.mark.parametrize("bad,match", [
     (torch.full((1, 256, 3), float("nan")), "NaN"),
     (torch.rand(1, 20, 3), "too few points"),

@@ -19,3 +19,6 @@ data:
 train:
   batch_size: 32
   seed: 0
+  # gamma (the similarity sharpness) is chosen on the validation split from this grid, as
+  # Point-NN searches it per data set (it searches on the test split; we keep that apart)
+  gamma_grid: [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000]

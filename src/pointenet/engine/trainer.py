@@ -188,19 +188,30 @@ class Trainer:
             writer.writerow(self.log_fields)
             writer.writerows([row[k] for k in self.log_fields] for row in self.history)
 
-    def _memorize(self, train_loader) -> None:
-        """Fill a training-free model's feature memory with the training set (no augmentation)."""
+    @torch.no_grad()
+    def _encode_all(self, loader, desc: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """A training-free model's features ``[M, D]`` and labels ``[M]`` of a whole split."""
         feats, labels = [], []
-        with torch.no_grad():
-            for batch in tqdm(train_loader, desc="memory", disable=not self.progress, leave=False):
-                feats.append(self.model.encode(batch["points"].to(self.device)).cpu())
-                labels.append(batch["label"])
-        self.model.memorize(torch.cat(feats).to(self.device), torch.cat(labels).to(self.device))
+        for batch in tqdm(loader, desc=desc, disable=not self.progress, leave=False):
+            feats.append(self.model.encode(batch["points"].to(self.device)))
+            labels.append(batch["label"].to(self.device))
+        return torch.cat(feats), torch.cat(labels)
+
+    def _memorize(self, train_loader, val_loader) -> None:
+        """Fill a training-free model's feature memory with the training set (no augmentation);
+        with ``train.gamma_grid``, choose its similarity sharpness on the validation split."""
+        self.model.memorize(*self._encode_all(train_loader, "memory"))
+        grid = self.cfg["train"].get("gamma_grid")
+        if grid:
+            gamma = self.model.select_gamma(*self._encode_all(val_loader, "gamma"), list(grid))
+            self.cfg["model"]["gamma"] = gamma
+            if self.progress:
+                tqdm.write(f"gamma {gamma:g} (best validation accuracy over train.gamma_grid)")
 
     def _epoch(self, train_loader, val_loader) -> dict[str, Any]:
         t, start = self.cfg["train"], time.time()
         if self.training_free:
-            self._memorize(_loader(self.train_set, int(t["batch_size"]), False))
+            self._memorize(_loader(self.train_set, int(t["batch_size"]), False), val_loader)
             self.epoch += 1
             return self._after_epoch(val_loader, 0.0, 0.0, 0, 1, start)
         self.model.train()
