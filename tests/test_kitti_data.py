@@ -372,7 +372,7 @@ def test_detection_dataset_layouts_and_errors(tmp_path):
     (root / "ImageSets" / "bad.txt").write_text("000001\n000009\n")
     with pytest.raises(KittiDataError, match="missing, e.g. 000009.bin"):
         KittiDetection(root, imageset="bad")
-    with pytest.raises(KittiDataError, match=r"ImageSets/train.txt: image set not found"):
+    with pytest.raises(KittiDataError, match=r"ImageSets/train.txt: no such image set"):
         KittiDetection(root, imageset="train")
     with pytest.raises(KittiDataError, match="root folder not found(.|\n)*expected KITTI object layout"):
         KittiDetection(tmp_path / "nowhere")

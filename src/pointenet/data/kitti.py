@@ -53,7 +53,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from .kitti_label import CLASSES, empty_annotation, read_label, write_label
+from .kitti_label import CLASSES, empty_annotation, read_ascii, read_label, write_label
 
 __all__ = ["KittiDataError", "read_velodyne", "png_size", "Calibration", "boxes_camera_to_lidar",
            "boxes_lidar_to_camera", "boxes_to_image_bbox", "fov_mask", "observation_angle",
@@ -164,12 +164,7 @@ class Calibration:
 
     def __init__(self, path: PathLike):
         path = Path(path)
-        try:
-            text = path.read_text(encoding="ascii")
-        except FileNotFoundError:
-            raise KittiDataError(f"{path}: no such calibration file") from None
-        except (UnicodeDecodeError, OSError) as err:
-            raise KittiDataError(f"{path}: not a KITTI calibration text file ({err})") from None
+        text = read_ascii(path, "calibration file", KittiDataError)
         values: Dict[str, np.ndarray] = {}
         for lineno, line in enumerate(text.splitlines(), 1):
             cols = line.split()
@@ -463,12 +458,7 @@ class KittiDetection:
         path = Path(imageset)
         if not (path.suffix == ".txt" and path.is_file()):
             path = self.root / "ImageSets" / f"{imageset}.txt"
-        try:
-            text = path.read_text(encoding="ascii")
-        except FileNotFoundError:
-            raise KittiDataError(f"{path}: image set not found\n{LAYOUT}") from None
-        except (UnicodeDecodeError, OSError) as err:
-            raise KittiDataError(f"{path}: not an image-set text file ({err})") from None
+        text = read_ascii(path, "image set", KittiDataError, f"\n{LAYOUT}")
         ids = [line.strip() for line in text.splitlines() if line.strip()]
         bad = [i for i in ids if not i.replace("_", "").isalnum()]
         if bad:

@@ -54,6 +54,17 @@ class KittiLabelError(ValueError):
     """A KITTI label / result file is missing or malformed; the message starts with its path."""
 
 
+def read_ascii(path: Path, what: str, error: type = KittiLabelError, missing: str = "") -> str:
+    """The text of a KITTI ascii file; ``error(f"{path}: ...")`` when it is missing (``missing`` is
+    appended to that message, e.g. the expected layout) or not ascii text."""
+    try:
+        return path.read_text(encoding="ascii")
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}{missing}") from None
+    except (UnicodeDecodeError, OSError) as err:
+        raise error(f"{path}: not a KITTI {what} text file ({err})") from None
+
+
 def empty_annotation(n: int = 0) -> Dict[str, np.ndarray]:
     """An annotation with ``n`` zero rows (``name`` empty strings)."""
     return {"name": np.full(n, "", dtype=object), "truncated": np.zeros(n), "occluded": np.zeros(n, np.int64),
@@ -68,12 +79,7 @@ def read_label(path: PathLike, with_score: bool | None = None) -> Dict[str, np.n
     Blank lines are skipped.  Raises :class:`KittiLabelError` naming the file and line.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="ascii")
-    except FileNotFoundError:
-        raise KittiLabelError(f"{path}: no such label file") from None
-    except (UnicodeDecodeError, OSError) as err:
-        raise KittiLabelError(f"{path}: not a KITTI label text file ({err})") from None
+    text = read_ascii(path, "label file")
     rows = [(i, line.split()) for i, line in enumerate(text.splitlines(), 1) if line.strip()]
     ann = empty_annotation(len(rows))
     for r, (lineno, cols) in enumerate(rows):
