@@ -11,7 +11,7 @@ DSE runs on the per-point geometric features ``f^g`` of a scene-level MGE:
   expectation of the bin value under it. The branch is trained by cross-entropy against the
   point's own planar range (a two-hot target whose expectation is exactly that range's value),
   never through eq. 8: eq. 8 decreases monotonically as ``d`` shrinks, so a ``d`` trained through
-  it collapses to 0 (``docs/dse-notes.md`` has the derivation and the other choices).
+  it collapses to 0 (``docs/paper-notes.md``, section "Scene level", has the derivation and the other choices).
 
 Losses, computed from logits in log space (finite values and gradients for any logit, for
 ``p_t -> 0`` and ``p_t -> 1``, and for ``d -> 0``):
