@@ -1,0 +1,1 @@
+"""Adapters that plug pointenet modules into other detection frameworks (optional dependencies)."""
