@@ -84,3 +84,17 @@ def test_folded_cache_follows_weight_updates():
     ref = reference_from(fast).eval()
     with torch.no_grad():
         assert torch.allclose(after, ref(x), rtol=1e-4, atol=1e-5)
+
+
+def test_folded_weights_follow_running_statistics_updated_without_grad():
+    """Eval after a no-grad train-mode pass (re-estimating BN statistics) uses the new statistics."""
+    torch.manual_seed(0)
+    layer = layers.LinearBN(4, 3)
+    x = torch.randn(64, 4) * 2 + 1
+    with torch.no_grad():
+        before = layer.eval()(x)
+        layer.train()(x)
+        after = layer.eval()(x)
+        want = torch.relu(layer.bn(layer.linear(x)))
+    assert not torch.allclose(before, after)
+    assert torch.allclose(after, want, atol=1e-6)

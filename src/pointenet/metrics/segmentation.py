@@ -37,7 +37,8 @@ def batch_shape_ious(pred: torch.Tensor, target: torch.Tensor, parts: torch.Tens
     """Per-shape mean part IoU of a batch.
 
     Args:
-        pred, target: int64 ``[B, N]`` global part ids.
+        pred: int64 ``[B, N]`` predicted global part ids.
+        target: int64 ``[B, N]`` ground-truth global part ids.
         parts: int64 ``[B, K]`` the parts of each shape's category, padded with ``-1``.
         protocol: ``"pointnet2"`` or ``"release"`` (see the module docstring).
 
@@ -67,7 +68,8 @@ def shape_ious(pred: torch.Tensor, target: torch.Tensor, parts: Sequence[int],
     """Mean IoU of one shape over its category's ``parts``.
 
     Args:
-        pred, target: int64 ``[N]`` global part ids of the shape's points.
+        pred: int64 ``[N]`` predicted global part ids of the shape's points.
+        target: int64 ``[N]`` their ground-truth global part ids.
         parts: the global part ids of the shape's category.
         protocol: ``"pointnet2"`` (default; a part absent from both target and prediction
             counts 1, mean over all ``parts``) or ``"release"`` (parts absent from the target

@@ -117,7 +117,10 @@ def folded(linear: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.T
     Cached on ``bn`` until any of the tensors involved changes (their version counters), so chunked
     evaluation folds each layer once per weight update, not once per chunk.
     """
-    tensors = (linear.weight, linear.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+    # num_batches_tracked too: nn.BatchNorm's own kernel updates the running statistics without
+    # bumping their version counters (e.g. a train-mode forward under no_grad), but not that one.
+    tensors = (linear.weight, linear.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var,
+               bn.num_batches_tracked)
     key = tuple((t.data_ptr(), t._version) if t is not None else None for t in tensors)
     cache = getattr(bn, "_pointenet_folded", None)
     if cache is not None and cache[0] == key and not torch.is_grad_enabled():
