@@ -26,20 +26,29 @@ def model_info(preset: str) -> dict:
     channels = 6 if "normal" in spec.get("input_features", ["xyz"]) else 3
     seg = spec["name"] == "pointenet-partseg"
 
-    def inputs(batch):
+    def inputs(batch, training=False):
+        if hasattr(model, "example_inputs"):  # structured inputs (the detector: frames, boxes, labels)
+            return model.example_inputs(batch, training)
         pts = torch.rand(batch, n, channels)
         return (pts, torch.zeros(batch, dtype=torch.long)) if seg else (pts,)
 
     model.train()
-    model(*inputs(2)).sum().backward()
+    out = model(*inputs(2, True))
+    (out["loss"] if isinstance(out, dict) else out.sum()).backward()
     active = sum(p.numel() for p in model.parameters() if p.grad is not None)
     model.eval()
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        out = model(*inputs(1))
-    return {"preset": preset, "model": spec["name"],
+        first = inputs(1)
+        out = model(*first)
+    info = {"preset": preset, "model": spec["name"],
             "params": sum(p.numel() for p in model.parameters() if p.requires_grad),
             "params_active": active, "flops": int(counter.get_total_flops()),
-            "input_shape": [1, n, channels], "output_shape": list(out.shape)}
+            "input_shape": list(first[0].shape),
+            # the detector returns one dict per frame: report [frames, K, 7] of its boxes
+            "output_shape": list(out.shape) if isinstance(out, torch.Tensor) else [len(out), *out[0]["boxes"].shape]}
+    if getattr(model, "plugin", None) is not None:
+        info["params_plugin"] = sum(p.numel() for p in model.plugin.parameters() if p.requires_grad)
+    return info
 
 
 def run(args) -> int:

@@ -2,12 +2,12 @@
 
 from types import ModuleType
 
-from . import classification, partseg
+from . import classification, detection, partseg
 
 #: The task of each registered model.
 TASK_OF_MODEL = {"pointenet-cls": "classification", "point-nn": "classification",
-                 "pointenet-partseg": "partseg"}
-TASKS: dict[str, ModuleType] = {"classification": classification, "partseg": partseg}
+                 "pointenet-partseg": "partseg", "pointrcnn": "detection"}
+TASKS: dict[str, ModuleType] = {"classification": classification, "partseg": partseg, "detection": detection}
 
 
 def task_for(model_name: str) -> tuple[str, ModuleType]:

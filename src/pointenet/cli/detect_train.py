@@ -1,0 +1,42 @@
+"""``pointenet detect train [--preset det-sim] [--data SPEC] [--out DIR] [key=value ...]``.
+
+The arguments and the loop of ``pointenet train`` (checkpoints, resume, ``log.csv``,
+``metrics.json``, progress bars, torchrun), for detection presets; the default is ``det-sim``
+(the slim detector on simulated frames) and ``--data kitti:ROOT`` trains on a KITTI tree.
+"""
+
+from __future__ import annotations
+
+from . import train
+
+DEFAULT_PRESET = "det-sim"
+
+
+def add_parser(sub) -> None:
+    train.add_parser(sub)  # the same arguments as `pointenet train`
+    p = sub.choices["train"]
+    p.description = ("Train a detector with the loop of 'pointenet train' (checkpoints, resume, log.csv, "
+                     "metrics.json, progress bars); default preset det-sim on simulated frames.")
+    for action in p._actions:
+        if action.dest == "preset":
+            action.help = f"shipped detection preset (default: {DEFAULT_PRESET}; also det-sim-mge, " \
+                          f"det-sim-mge-dse-nod, det-sim-mge-dse, pointrcnn-kitti, pointrcnn-kitti-pointenet)"
+        elif action.dest == "data":
+            action.help = "data set spec: simulated (default) or kitti:/path/to/kitti"
+    for choice in getattr(sub, "_choices_actions", []):
+        if choice.dest == "train":
+            choice.help = "train the PointRCNN-style detector (default: det-sim on simulated frames)"
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from ..engine.config import load_config
+    from ..tasks import TASK_OF_MODEL
+
+    if args.preset is None and args.config is None:
+        args.preset = DEFAULT_PRESET
+    name = load_config(args.preset, args.config, args.overrides)["model"]["name"]
+    if TASK_OF_MODEL.get(name) != "detection":
+        raise ValueError(f"'pointenet detect train' trains detectors; {args.preset or args.config} is a "
+                         f"{name!r} config (use 'pointenet train')")
+    return train.run(args)
