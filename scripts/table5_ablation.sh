@@ -21,7 +21,7 @@ for seed in 0 1; do
   for row in spatial spatial-normal spatial-curvature all-concat all-maa; do
     dir="$OUT/$row-s$seed"
     [ -f "$dir/metrics.json" ] && continue
-    resume=(); [ -f "$dir/last.pt" ] && resume=(--resume)
+    resume=(); [ -f "$dir/last.pt" ] && resume=(--resume "$dir/last.pt")
     pointenet train --preset modelnet10 --data "folder:$DATA" --out "$dir" --no-progress \
       "${resume[@]}" train.epochs="$EPOCHS" train.seed="$seed" ${ROWS[$row]}
   done

@@ -15,7 +15,7 @@ for seed in $SEEDS; do
   for preset in det-sim det-sim-mge det-sim-mge-dse-nod det-sim-mge-dse; do
     dir="$OUT/$preset"; [ "$seed" = 0 ] || dir="$dir-s$seed"
     [ -f "$dir/metrics.json" ] && continue
-    resume=(); [ -f "$dir/last.pt" ] && resume=(--resume)
+    resume=(); [ -f "$dir/last.pt" ] && resume=(--resume "$dir/last.pt")
     start=$(date +%s)
     pointenet detect train --preset "$preset" --out "$dir" --no-progress --json "${resume[@]}" \
       data.cache="$CACHE" train.seed="$seed"
