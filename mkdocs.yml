@@ -97,6 +97,7 @@ nav:
   - Configuration and presets: configuration.md
   - Performance: performance.md
   - Results: results.md
+  - Detection results: detection-results.md
   - Model cards:
       - modelnet10: model-cards/modelnet10.md
   - Paper notes: paper-notes.md

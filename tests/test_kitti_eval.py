@@ -720,3 +720,15 @@ def test_matches_reference_evaluator_on_real_frames(tmp_path):
     res = _evaluate_as_files(tmp_path, gt, noisy_predictions(gt, 7, sigma=0.05), ids)
     for (cls, key), values in REFERENCE_AP["real"].items():
         assert tuple(res[cls][key][lv] for lv in LEVELS) == pytest.approx(values, abs=1e-8), (cls, key)
+
+
+def test_no_detections_at_all_gives_zero_ap_not_an_error():
+    """Frames with ground truth but no detection of any class: AP 0 everywhere (it crashed)."""
+    from pointenet.data.kitti_label import empty_annotation
+    from pointenet.metrics.kitti import kitti_eval
+
+    gt = empty_annotation(1)
+    gt["name"][0], gt["bbox"][0] = "Car", [100, 100, 200, 200]
+    gt["dimensions"][0], gt["location"][0] = [1.5, 1.6, 3.9], [0, 1.5, 20]
+    res = kitti_eval([gt, gt], [empty_annotation(0), empty_annotation(0)])
+    assert all(v == 0.0 for cls in res.values() for metric in cls.values() for v in metric.values())

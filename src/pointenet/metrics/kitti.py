@@ -401,6 +401,8 @@ def _ignore_flags(ch: _Chunk, difficulty: str):
 
 def _first_pass(ch: _Chunk, cand: np.ndarray, ig_gt: np.ndarray, ig_det: np.ndarray) -> np.ndarray:
     """Scores of the true positives when each object takes its highest-scoring candidate."""
+    if ch.D == 0:  # no detection in any frame of the chunk
+        return np.zeros(0)
     f = cand.shape[0]
     rows = np.arange(f)
     assigned = np.zeros((f, ch.D), bool)
