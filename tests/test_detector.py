@@ -17,6 +17,7 @@ from pointenet.data.lidar_sim import write_simulated_kitti
 from pointenet.data.scenes import SimulatedScenes, sample_points
 from pointenet.data.spec import build_dataset
 from pointenet.metrics.kitti import evaluate_folder
+from pointenet.metrics.kitti import kitti_eval
 from pointenet.models import create_model, load_preset
 from pointenet.models.pointrcnn import (PointRCNN, boxes_from_canonical, boxes_to_canonical,
                                         canonical_transform, point_targets, sample_roi_points)
@@ -208,7 +209,7 @@ def test_overfits_one_simulated_frame(frame):
     assert np.mean(losses[-10:]) < 0.2 * np.mean(losses[:3])
     fr, boxes, names, scores, _ = next(T.predict(model, [batch]))
     dt = T.detections_to_annotation(boxes, names, scores, fr["calib"], fr["image_size"])
-    ap = T._kitti_eval([fr["annotation"]] * 50, [dt] * 50, ["Car"])["car"]
+    ap = kitti_eval([fr["annotation"]] * 50, [dt] * 50, ["Car"])["car"]
     assert ap["bev_r40"]["moderate"] > 60.0
     assert T.evaluate(model, [batch], None)["seg_iou"] > 0.8
 

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..metrics.kitti import kitti_eval
 from .common import to_model_device
 
 PRIMARY = "car_3d_moderate"
@@ -168,24 +169,6 @@ def predict(model: nn.Module, loader, progress: bool = False):
 # evaluation
 
 
-def _kitti_eval(gts: list[dict], dts: list[dict], classes) -> dict:
-    """:func:`~pointenet.metrics.kitti.kitti_eval`, with one dummy detection appended to every frame:
-    a ``Misc`` box (a type no metric counts) of zero 2D height far behind the camera, ignored by
-    every metric and overlapping nothing. Without it the evaluator fails (an argmax over an empty
-    axis in its first matching pass) whenever a chunk of frames holds no detection of the evaluated
-    class -- e.g. a frame without any Car detection."""
-    from ..data.kitti_label import empty_annotation
-    from ..metrics.kitti import kitti_eval
-
-    dummy = empty_annotation(1)
-    dummy["name"][0], dummy["dimensions"][0], dummy["location"][0] = "Misc", [1.0, 1.0, 1.0], [0.0, 0.0, -100.0]
-
-    def pad(dt: dict) -> dict:
-        return {k: np.concatenate([np.asarray(dt[k]).reshape(-1, *np.shape(v)[1:]), v]) for k, v in dummy.items()}
-
-    return kitti_eval(gts, [pad(d) for d in dts], classes)
-
-
 def _planar_range(ann: dict) -> np.ndarray:
     loc = np.asarray(ann["location"], np.float64).reshape(-1, 3)
     return np.hypot(loc[:, 0], loc[:, 2])
@@ -255,13 +238,13 @@ def evaluate(model: nn.Module, loader, dataset, progress: bool = False, **_) -> 
             dse.update(det["dse_scores"].cpu(), fg)
             for key, (lo, hi) in _seg_bins().items():
                 dse_r[key].update(det["dse_scores"].cpu(), fg, (rng >= lo) & (rng < hi))
-    ap = _kitti_eval(gts, dts, classes)
+    ap = kitti_eval(gts, dts, classes)
     out = {f"{_SHORT.get(c, c)}_3d_{d}": ap[c]["3d_r40"][d] for c in ap for d in ("easy", "moderate", "hard")}
     out["car_bev_moderate"] = ap["car"]["bev_r40"]["moderate"] if "car" in ap else 0.0
     out["mean_3d_moderate"] = float(np.mean([ap[c]["3d_r40"]["moderate"] for c in ap]))
     for key, (lo, hi) in _seg_bins().items():
         pairs = [_in_range(g, d, lo, hi) for g, d in zip(gts, dts)]
-        car = _kitti_eval([p[0] for p in pairs], [p[1] for p in pairs], ["Car"])["car"]
+        car = kitti_eval([p[0] for p in pairs], [p[1] for p in pairs], ["Car"])["car"]
         out[f"car_3d_mod_{key}"] = car["3d_r40"]["moderate"]
     out.update(seg_iou=seg.value(), dse_iou=dse.value() if has_dse else -1.0, ap=ap,
                seg_iou_by_range={k: v.value() for k, v in seg_r.items()},
