@@ -20,6 +20,19 @@ ROWS = {"det-sim": "PointRCNN (slim)", "det-sim-mge": "+ MGE", "det-sim-mge-dse-
         "det-sim-mge-dse": "+ MGE + DSE w/ d"}
 
 
+RANGES = ("0_20", "20_40", "40_inf")
+
+
+def _by_range(an: list[dict], key: str) -> str:
+    """Mean over seeds of ``an[i][key][range]`` for each range, as three table cells (dashes when
+    the runs have no such entry, e.g. no DSE)."""
+    import numpy as np
+
+    if not an[0].get(key):
+        return "– | – | –"
+    return " | ".join(f"{np.mean([a[key][k] for a in an]):.3f}" for k in RANGES)
+
+
 def analysis(run: Path) -> dict:
     """Extended test-split metrics of ``run/best.pt`` (cached)."""
     cache = run / "analysis.json"
@@ -143,13 +156,10 @@ def main(out: str = "runs/det-ablation") -> None:
         if not an:
             continue
         avg = lambda f: float(np.mean([f(a) for a in an]))  # noqa: E731
-        rng = ("0_20", "20_40", "40_inf")
-        car = " | ".join(f"{avg(lambda a: a[f'car_3d_mod_{k}']):.2f}" for k in rng)
-        seg = " | ".join(f"{avg(lambda a: a['seg_iou_by_range'][k]):.3f}" for k in rng)
-        dse = (" | ".join(f"{avg(lambda a: a['dse_iou_by_range'][k]):.3f}" for k in rng)
-               if an[0].get("dse_iou_by_range") else "– | – | –")
+        car = " | ".join(f"{avg(lambda a: a[f'car_3d_mod_{k}']):.2f}" for k in RANGES)
         print(f"| {ROWS[p]} | {len(an)} | {car} | {avg(lambda a: a['ped_3d_moderate']):.2f} | "
-              f"{avg(lambda a: a['cyc_3d_moderate']):.2f} | {seg} | {dse} |")
+              f"{avg(lambda a: a['cyc_3d_moderate']):.2f} | {_by_range(an, 'seg_iou_by_range')} | "
+              f"{_by_range(an, 'dse_iou_by_range')} |")
 
     print("\nForeground segmentation AP (threshold-free; test split, mean over seeds) by distance:\n")
     print("| row | stage-1 AP 0-20 | 20-40 | 40+ | DSE AP 0-20 | 20-40 | 40+ |")
@@ -158,11 +168,7 @@ def main(out: str = "runs/det-ablation") -> None:
         an = [analysis(d) for _, d in done[p]]
         if not an:
             continue
-        avg = lambda f: float(np.mean([f(a) for a in an]))  # noqa: E731
-        rng = ("0_20", "20_40", "40_inf")
-        seg = " | ".join(f"{avg(lambda a: a['seg_ap_by_range'][k]):.3f}" for k in rng)
-        dse = (" | ".join(f"{avg(lambda a: a['dse_ap_by_range'][k]):.3f}" for k in rng)
-               if an[0].get("dse_ap_by_range") else "– | – | –")
+        seg, dse = _by_range(an, "seg_ap_by_range"), _by_range(an, "dse_ap_by_range")
         print(f"| {ROWS[p]} | {seg} | {dse} |")
     if done["det-sim"]:
         fg = analysis(done["det-sim"][0][1])["fg_points_by_range"]
