@@ -98,3 +98,69 @@ def test_folded_weights_follow_running_statistics_updated_without_grad():
         want = torch.relu(layer.bn(layer.linear(x)))
     assert not torch.allclose(before, after)
     assert torch.allclose(after, want, atol=1e-6)
+
+
+def test_batch_statistics_do_not_cancel_when_the_mean_dwarfs_the_spread(monkeypatch):
+    """float32 rows around 1000 with std 0.01: the block-merged variance keeps its digits (the
+    one-pass ``E[x^2] - E[x]^2`` in float32 would give noise of order 1e-1)."""
+    monkeypatch.setattr(layers, "_CHUNK_BYTES", 1024)
+    x = torch.randn(5000, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 0.01 + 1000
+    blocks = layers._row_chunks(x.float())
+    total, sumsq, n = layers._block_stats(x.float()[s:s + blocks.step] for s in blocks)
+    assert n == 5000
+    assert torch.allclose((sumsq / n).double(), x.var(0, unbiased=False), rtol=1e-3)
+
+
+def _pool_chunks(monkeypatch, centres, K, D, itemsize=8):
+    from pointenet.nn import mge
+    monkeypatch.setattr(mge, "_POOL_CHUNK_BYTES", centres * K * D * itemsize)
+
+
+def test_residual_relu_pool_matches_autograd_composition(monkeypatch):
+    from pointenet.nn.mge import max_mean_pool, residual_max_mean_pool
+    _pool_chunks(monkeypatch, 3, 9, 5)
+    g = torch.Generator().manual_seed(0)
+    y, x = (torch.randn(2, 20, 9, 5, generator=g, dtype=torch.float64, requires_grad=True) for _ in range(2))
+    out = residual_max_mean_pool(y, x)
+    ref = max_mean_pool((y + x).relu())
+    grad = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    assert torch.allclose(out, ref, atol=1e-12)
+    for a, b in zip(torch.autograd.grad(out, (y, x), grad), torch.autograd.grad(ref, (y, x), grad)):
+        assert torch.allclose(a, b, atol=1e-12)
+    assert torch.autograd.gradcheck(residual_max_mean_pool, (y, x))
+
+
+@pytest.mark.parametrize("weighted", [True, False])
+def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weighted):
+    """Eq. 4 in training mode (gather, centre sum, batch norm, ReLU, PosE weighting) against the
+    same steps by autograd: output, gradients of the projections and BN parameters, running stats."""
+    from pointenet.nn.mge import _SpatialEncodingTrain, encode_train
+    from pointenet.ops import gather
+    B, N, G, K, D = 2, 50, 13, 7, 6
+    _pool_chunks(monkeypatch, 3, K, D)
+    g = torch.Generator().manual_seed(0)
+    proj = torch.randn(B, N, D, generator=g, dtype=torch.float64, requires_grad=True)
+    ctr = torch.randn(B, G, D, generator=g, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, N, (B, G, K), generator=g)
+    w = torch.rand(B, G, K, D, generator=g, dtype=torch.float64) if weighted else None
+    bn, bn_ref = torch.nn.BatchNorm1d(D).double(), torch.nn.BatchNorm1d(D).double()
+    with torch.no_grad():
+        bn.weight.uniform_(0.5, 2.0)
+        bn.bias.uniform_(-1.0, 1.0)
+    bn_ref.load_state_dict(bn.state_dict())
+    out = encode_train(proj, ctr, idx, w, bn)
+    u = gather(proj, idx) + ctr.unsqueeze(-2)
+    ref = bn_ref(u.reshape(-1, D)).reshape(u.shape).relu()
+    ref = (ref + w) * w if weighted else ref
+    grad = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    assert torch.allclose(out, ref, atol=1e-12)
+    got = torch.autograd.grad(out, (proj, ctr, bn.weight, bn.bias), grad)
+    want = torch.autograd.grad(ref, (proj, ctr, bn_ref.weight, bn_ref.bias), grad)
+    for a, b in zip(got, want):
+        assert torch.allclose(a, b, atol=1e-10)
+    assert torch.allclose(bn.running_mean, bn_ref.running_mean) and torch.allclose(bn.running_var, bn_ref.running_var)
+    rows = (idx + torch.arange(B).view(B, 1, 1) * N).flatten(0, 1)
+    flat_w = None if w is None else w.reshape(-1, K, D)
+    assert torch.autograd.gradcheck(
+        lambda p, c: _SpatialEncodingTrain.apply(p.reshape(-1, D), c.reshape(-1, D), rows, flat_w,
+                                                 bn.weight, bn.bias, 1e-5, False)[0], (proj, ctr))

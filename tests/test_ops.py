@@ -106,6 +106,33 @@ def test_jacobi_eigh_matches_lapack():
     assert torch.allclose((vecs * ref_vecs).sum(1).abs(), torch.ones(500, 3, dtype=torch.float64), atol=1e-6)  # same axes up to sign
 
 
+def test_jacobi_eigh_matches_lapack_on_random_symmetric():
+    from pointenet.ops import sym3_eigh
+
+    g = torch.Generator().manual_seed(11)
+    a = torch.randn(2000, 3, 3, generator=g, dtype=torch.float64)
+    m = a + a.transpose(1, 2)  # indefinite
+    vals, vecs = sym3_eigh(m)
+    ref_vals, ref_vecs = torch.linalg.eigh(m)
+    assert torch.allclose(vals, ref_vals, rtol=0, atol=1e-10)
+    sep = (ref_vals[:, 1:] - ref_vals[:, :-1]).amin(1) > 1e-2  # eigenvectors unique up to sign
+    assert sep.sum() > 1900
+    sign = (vecs * ref_vecs).sum(1, keepdim=True).sign()
+    assert torch.allclose(vecs[sep] * sign[sep], ref_vecs[sep], rtol=0, atol=1e-10)
+
+
+def test_jacobi_eigh_degenerate_matrices():
+    from pointenet.ops import sym3_eigh
+
+    m = torch.stack([torch.zeros(3, 3), torch.eye(3), torch.diag(torch.tensor([2.0, 1.0, 2.0])),
+                     torch.full((3, 3), 1.0), torch.tensor([[1.0, -1, 0], [-1, 1, 0], [0, 0, 0]])]).double()
+    vals, vecs = sym3_eigh(m)
+    assert torch.isfinite(vals).all() and torch.isfinite(vecs).all()
+    assert torch.allclose(vals, torch.linalg.eigh(m)[0], rtol=0, atol=1e-12)
+    assert torch.allclose(vecs.transpose(1, 2) @ vecs, torch.eye(3, dtype=m.dtype).expand_as(m), atol=1e-12)
+    assert torch.allclose(vecs @ torch.diag_embed(vals) @ vecs.transpose(1, 2), m, atol=1e-12)
+
+
 def test_covariance_matches_eq5():
     p = torch.rand(4, 10, 3, dtype=torch.float64)
     mean = p.mean(1, keepdim=True)
@@ -190,3 +217,23 @@ def test_interpolation_exact_on_known_points_and_hand_case():
     expected = (w * torch.tensor([1.0, 2.0, 3.0])).sum() / w.sum()
     out = three_nn_interpolate(torch.zeros(1, 1, 3, dtype=torch.float64), src, feat)
     assert torch.allclose(out.flatten(), expected.double(), atol=1e-6)
+
+
+def test_pose_difference_is_pose_of_the_offsets():
+    """Angle addition from per-point tables equals PosE of the offsets computed in float64 (and
+    is closer to it than float32 PosE of float32 offsets)."""
+    from pointenet.ops import pose_difference, pose_table
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 300, 3, generator=g) * 8 - 4
+    idx = torch.randint(0, 300, (2, 20, 9), generator=g)
+    ctr = torch.randint(0, 300, (2, 20), generator=g)
+    exact = pose(gather(x.double(), idx) - gather(x.double(), ctr).unsqueeze(-2), 72, 1000.0, 100.0)
+    table = pose_table(x, 72, 1000.0, 100.0)
+    assert table.dtype == torch.float32 and table.shape == (2, 300, 144)
+    t_nbr, t_ctr = gather(table, idx), gather(table, ctr).unsqueeze(-2)
+    got = pose_difference(t_nbr, t_ctr)
+    assert (got.double() - exact).abs().max() < 1e-6
+    in_place = pose_difference(t_nbr, t_ctr, out=t_nbr[..., :72])
+    assert torch.equal(in_place, t_nbr[..., :72]) and (in_place.double() - exact).abs().max() < 1e-6
+    direct = pose(gather(x, idx) - gather(x, ctr).unsqueeze(-2), 72, 1000.0, 100.0)
+    assert (got.double() - exact).abs().max() < (direct.double() - exact).abs().max()

@@ -8,6 +8,8 @@ are several times faster than ``var_mean`` or ``native_batch_norm`` on channels-
 
 from __future__ import annotations
 
+from typing import Iterable
+
 import torch
 import torch.distributed as dist
 from torch import nn
@@ -21,6 +23,56 @@ def _row_chunks(x: torch.Tensor) -> range:
     return range(0, x.shape[0], max(256, _CHUNK_BYTES // (x.element_size() * x.shape[1])))
 
 
+def _block_stats(blocks: Iterable[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Column sums, sums of squared deviations from the column means, and row count of the row
+    blocks ``[m, C]`` of one tensor, in one pass: each block's own statistics (in cache), merged
+    exactly (Chan et al.), so there is no cancellation when ``|mean| >> std``."""
+    total = sumsq = None
+    n = 0
+    for blk in blocks:
+        m, bsum = blk.shape[0], blk.sum(0)
+        dev = blk - bsum / m
+        bsq = (dev * dev).sum(0)
+        if n:
+            delta = bsum / m - total / n
+            sumsq = sumsq + bsq + delta * delta * (n * m / (n + m))
+            total = total + bsum
+        else:
+            total, sumsq = bsum, bsq
+        n += m
+    return total, sumsq, n
+
+
+def _batch_stats(total: torch.Tensor, sumsq: torch.Tensor, M: int, eps: float, sync: bool):
+    """Mean, biased variance, inverse std and row count from :func:`_block_stats`, over the rows of
+    every rank when ``sync`` (SyncBatchNorm; the variance merged exactly as well)."""
+    mean = total / M
+    if sync:
+        local_mean, local_m = mean, M
+        total = torch.cat([total, total.new_tensor([M])])
+        dist.all_reduce(total)
+        total, M = total[:-1], float(total[-1])
+        mean = total / M
+        sumsq = sumsq + local_m * (local_mean - mean) ** 2
+        dist.all_reduce(sumsq)
+    var = sumsq / M
+    return mean, var, torch.rsqrt(var + eps), M
+
+
+def _backward_coefficients(gsum, gx, mean, invstd, weight, M, sync):
+    """Batch-norm backward from ``gsum = sum(g)`` and ``gx = sum(g * x)`` over the rows: parameter
+    gradients (this rank's share; DDP averages them) and ``a, b, c`` with ``dx = c + g a + x b``."""
+    dweight, dbias = (gx - mean * gsum) * invstd, gsum
+    if sync:  # the input gradient sees every rank's rows through the statistics
+        sums = torch.cat([gsum, gx])
+        dist.all_reduce(sums)
+        gsum, gx = sums.split(len(gsum))
+    a = weight * invstd
+    b = -a * invstd * ((gx - mean * gsum) * invstd) / M
+    c = -a * gsum / M - b * mean
+    return dweight, dbias, a, b, c
+
+
 class _TrainBatchNormAct(torch.autograd.Function):
     """Batch norm over the rows of ``x [M, C]`` with batch statistics, optionally followed by ReLU.
 
@@ -32,26 +84,14 @@ class _TrainBatchNormAct(torch.autograd.Function):
     @staticmethod
     @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
     def forward(ctx, x, weight, bias, eps, relu, sync):
-        step = _row_chunks(x).step
-        M, total = x.shape[0], x.sum(0)
-        if sync:  # SyncBatchNorm: statistics over the rows of every rank
-            total = torch.cat([total, total.new_tensor([M])])
-            dist.all_reduce(total)
-            total, M = total[:-1], float(total[-1])
-        mean = total / M
-        sumsq = torch.zeros_like(mean)
-        for s in range(0, x.shape[0], step):  # two-pass variance: no cancellation when |mean| >> std
-            blk = x[s:s + step] - mean
-            sumsq += (blk * blk).sum(0)
-        if sync:
-            dist.all_reduce(sumsq)
-        var = sumsq / M
-        invstd = torch.rsqrt(var + eps)
+        chunks = _row_chunks(x)
+        total, sumsq, M = _block_stats(x[s:s + chunks.step] for s in chunks)
+        mean, var, invstd, M = _batch_stats(total, sumsq, M, eps, sync)
         scale = weight * invstd
         shift = bias - mean * scale
         y = torch.empty_like(x)
-        for s in range(0, x.shape[0], step):
-            out = torch.addcmul(shift, x[s:s + step], scale, out=y[s:s + step])
+        for s in chunks:
+            out = torch.addcmul(shift, x[s:s + chunks.step], scale, out=y[s:s + chunks.step])
             if relu:
                 out.relu_()
         ctx.save_for_backward(x, y, mean, invstd, weight)
@@ -62,24 +102,21 @@ class _TrainBatchNormAct(torch.autograd.Function):
     @torch.amp.custom_bwd(device_type="cuda")
     def backward(ctx, grad, _grad_mean, _grad_var, _grad_m=None):
         x, y, mean, invstd, weight = ctx.saved_tensors
-        M, step = ctx.M, _row_chunks(x).step
-        if ctx.relu:
-            grad = grad * (y > 0)
-        gsum = grad.sum(0)
-        gx = torch.zeros_like(mean)
-        for s in range(0, x.shape[0], step):
-            gx += (grad[s:s + step] * x[s:s + step]).sum(0)
-        dweight, dbias = (gx - mean * gsum) * invstd, gsum  # this rank's share; DDP averages them
-        if ctx.sync:  # the input gradient sees every rank's rows through the statistics
-            sums = torch.cat([gsum, gx])
-            dist.all_reduce(sums)
-            gsum, gx = sums.split(len(gsum))
-        a = weight * invstd
-        b = -a * invstd * ((gx - mean * gsum) * invstd) / M
-        c = -a * gsum / M - b * mean
+        chunks = _row_chunks(x)
+
+        def masked(blk):  # the ReLU mask, applied block by block in cache
+            return grad[blk] * (y[blk] > 0) if ctx.relu else grad[blk]
+        gsum, gx = torch.zeros_like(mean), torch.zeros_like(mean)
+        for s in chunks:
+            blk = slice(s, s + chunks.step)
+            g = masked(blk)
+            gsum += g.sum(0)
+            gx += (g * x[blk]).sum(0)
+        dweight, dbias, a, b, c = _backward_coefficients(gsum, gx, mean, invstd, weight, ctx.M, ctx.sync)
         dx = torch.empty_like(x)
-        for s in range(0, x.shape[0], step):
-            torch.addcmul(c, grad[s:s + step], a, out=dx[s:s + step]).addcmul_(x[s:s + step], b)
+        for s in chunks:
+            blk = slice(s, s + chunks.step)
+            torch.addcmul(c, masked(blk), a, out=dx[blk]).addcmul_(x[blk], b)
         return dx, dweight, dbias, None, None, None
 
 
@@ -90,16 +127,31 @@ def batch_norm_rows(x: torch.Tensor, bn: nn.BatchNorm1d, relu: bool = False) -> 
     With ``bn`` marked by :func:`sync_batchnorm` and ``torch.distributed`` initialised, the
     statistics (and their gradients) are taken over the rows of every rank (SyncBatchNorm).
     """
-    sync = getattr(bn, "_pointenet_sync", False) and dist.is_available() and dist.is_initialized()
-    if not (bn.training and torch.is_grad_enabled()) or (x.shape[0] < 2 and not sync):
+    if not fused_training(bn, x.shape[0]):
         y = bn(x)
         return y.relu_() if relu else y
-    y, mean, var, M = _TrainBatchNormAct.apply(x, bn.weight, bn.bias, bn.eps, relu, sync)
+    y, mean, var, M = _TrainBatchNormAct.apply(x, bn.weight, bn.bias, bn.eps, relu, synced(bn))
+    update_running_stats(bn, mean, var, M)
+    return y
+
+
+def synced(bn: nn.BatchNorm1d) -> bool:
+    """Whether ``bn`` takes its statistics over every rank (see :func:`sync_batchnorm`)."""
+    return getattr(bn, "_pointenet_sync", False) and dist.is_available() and dist.is_initialized()
+
+
+def fused_training(bn: nn.BatchNorm1d, rows: int) -> bool:
+    """Whether ``bn`` over ``rows`` rows takes the fused training path (batch statistics with
+    gradients; a single row is left to ``nn.BatchNorm1d``'s own error unless synced)."""
+    return bn.training and torch.is_grad_enabled() and (rows >= 2 or synced(bn))
+
+
+def update_running_stats(bn: nn.BatchNorm1d, mean: torch.Tensor, var: torch.Tensor, M: float) -> None:
+    """Running statistics updated exactly as ``nn.BatchNorm1d`` does (unbiased variance)."""
     with torch.no_grad():
         bn.running_mean.lerp_(mean, bn.momentum)
         bn.running_var.lerp_(var * (M / (M - 1)), bn.momentum)
         bn.num_batches_tracked += 1
-    return y
 
 
 def sync_batchnorm(model: nn.Module, enabled: bool = True) -> nn.Module:
@@ -179,6 +231,10 @@ class ResidualBlock(nn.Module):
         self.inner = LinearBN(dim, hidden, bias=bias)
         self.outer = LinearBN(hidden, dim, bias=bias, act=False)
 
+    def branch(self, x: torch.Tensor) -> torch.Tensor:
+        """The block without its residual sum and final ReLU: ``BN(W2 relu(BN(W1 x)))``."""
+        return self.outer(self.inner(x))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.outer(self.inner(x))
+        y = self.branch(x)
         return y.add_(x).relu_() if not torch.is_grad_enabled() else (y + x).relu_()

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterator
 
 import torch
 from torch import nn
 
-from ..ops import farthest_point_sample, gather, knn, normal_curvature, pose
-from .layers import LinearBN, ResidualBlock, batch_norm_rows, folded
+from ..ops import farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_table
+from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats,
+                     batch_norm_rows, folded, fused_training, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -25,6 +27,130 @@ def max_mean_pool(x: torch.Tensor, dim: int = -2) -> torch.Tensor:
     return peak + x.mean(dim)
 
 
+class _ResidualReluPool(torch.autograd.Function):
+    """``max_mean_pool(relu(y + x))`` over ``K`` for ``y, x [R, K, D]`` (training path).
+
+    The sum, ReLU and pooling run block by block in cache and ``relu(y + x)`` is never stored;
+    the backward rebuilds each block's gradient (``1/K`` everywhere plus the pooled gradient at the
+    arg-max, masked by the ReLU) in cache and writes it once. The same gradient goes to ``y`` and
+    ``x``.
+    """
+
+    @staticmethod
+    def forward(ctx, y, x):
+        R, K, D = y.shape
+        step = max(1, _POOL_CHUNK_BYTES // (y.element_size() * K * D))
+        out, arg = y.new_empty(R, D), torch.empty(R, D, dtype=torch.long, device=y.device)
+        for s in range(0, R, step):
+            z = (y[s:s + step] + x[s:s + step]).relu_()
+            peak = torch.max(z, 1, out=(out[s:s + step], arg[s:s + step]))[0]
+            peak += z.mean(1)
+        ctx.save_for_backward(y, x, arg)
+        ctx.step = step
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        y, x, arg = ctx.saved_tensors
+        R, K, D = y.shape
+        dy = torch.empty_like(y)
+        for s in range(0, R, ctx.step):
+            blk = slice(s, s + ctx.step)
+            g = grad[blk].unsqueeze(1)
+            buf = (g / K).expand(-1, K, -1).contiguous().scatter_add_(1, arg[blk].unsqueeze(1), g)
+            torch.mul(buf, (y[blk] + x[blk]) > 0, out=dy[blk])
+        return dy, dy
+
+
+_POOL_CHUNK_BYTES = 1 << 20
+
+
+class _SpatialEncodingTrain(torch.autograd.Function):
+    """Training path of eq. 4: ``(relu(BN(proj_j + ctr_c)) + w) * w`` for every neighbour ``j`` of
+    every centre ``c``, batch statistics over all neighbours.
+
+    The gathered, summed and normalised neighbourhood tensors are never stored: each block of
+    centres is gathered from the (small) per-point projections, summed, normalised and weighted
+    in cache, in forward and again in backward, whose gradient is scattered back to the points
+    block by block. Only the output is written (the input ``w`` is read).
+
+    Shapes: proj ``[P, D]`` (all points, flat), ctr ``[R, D]`` (all centres, flat), rows
+    ``[R, K]`` (flat point index of each neighbour), w ``[R, K, D]`` or None -> ``[R, K, D]``.
+    """
+
+    @staticmethod
+    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
+    def forward(ctx, proj, ctr, rows, w, weight, bias, eps, sync):
+        R, K = rows.shape
+        D = proj.shape[1]
+        step = max(1, _POOL_CHUNK_BYTES // (proj.element_size() * K * D))
+        blocks = [slice(s, s + step) for s in range(0, R, step)]
+
+        def summed(blk):  # proj_j + ctr_c for the centres in blk: [m, K, D], in cache
+            return proj.index_select(0, rows[blk].reshape(-1)).view(-1, K, D).add_(ctr[blk].unsqueeze(1))
+        total, sumsq, M = _block_stats(summed(b).view(-1, D) for b in blocks)
+        mean, var, invstd, M = _batch_stats(total, sumsq, M, eps, sync)
+        scale = weight * invstd
+        shift = bias - mean * scale
+        out = proj.new_empty(R, K, D)
+        for b in blocks:
+            y = torch.addcmul(shift, summed(b), scale, out=out[b]).relu_()
+            if w is not None:
+                y.add_(w[b]).mul_(w[b])
+        ctx.save_for_backward(proj, ctr, rows, w, mean, invstd, weight, scale, shift)
+        ctx.summed, ctx.blocks, ctx.M, ctx.sync = summed, blocks, M, sync
+        ctx.mark_non_differentiable(mean, var)
+        return out, mean, var, M
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type="cuda")
+    def backward(ctx, grad, _grad_mean, _grad_var, _grad_m=None):
+        proj, ctr, rows, w, mean, invstd, weight, scale, shift = ctx.saved_tensors
+        D = proj.shape[1]
+
+        def masked(b, u):  # d out / d BN-output, in cache
+            g = grad[b] if w is None else grad[b] * w[b]
+            return g.mul_(torch.addcmul(shift, u, scale) > 0)
+        gsum, gx = torch.zeros_like(mean), torch.zeros_like(mean)
+        for b in ctx.blocks:
+            u = ctx.summed(b)
+            g = masked(b, u)
+            gsum += g.sum((0, 1))
+            gx += (g * u).sum((0, 1))
+        dweight, dbias, a, bb, c = _backward_coefficients(gsum, gx, mean, invstd, weight, ctx.M, ctx.sync)
+        dproj, dctr = torch.zeros_like(proj), torch.empty_like(ctr)
+        for b in ctx.blocks:
+            u = ctx.summed(b)
+            du = torch.addcmul(c, masked(b, u), a).addcmul_(u, bb)
+            dproj.index_add_(0, rows[b].reshape(-1), du.view(-1, D))
+            torch.sum(du, 1, out=dctr[b])
+        return dproj, dctr, None, None, dweight, dbias, None, None
+
+
+def encode_train(proj: torch.Tensor, ctr: torch.Tensor, nbr_idx: torch.Tensor, w: torch.Tensor | None,
+                 bn: nn.BatchNorm1d) -> torch.Tensor:
+    """Eq. 4 in training mode, ``(relu(BN(proj_j + ctr_c)) + w) * w``, by
+    :class:`_SpatialEncodingTrain`. Shapes: proj ``[B, N, D]``, ctr ``[B, G, D]``, nbr_idx
+    ``[B, G, K]``, w ``[B, G, K, D]`` (no gradient) or None -> ``[B, G, K, D]``."""
+    B, N, D = proj.shape
+    rows = (nbr_idx + torch.arange(B, device=nbr_idx.device).view(B, 1, 1) * N).flatten(0, 1)
+    flat_w = None if w is None else w.reshape(-1, *w.shape[-2:])
+    out, mean, var, M = _SpatialEncodingTrain.apply(proj.reshape(B * N, D), ctr.reshape(-1, D), rows, flat_w,
+                                                    bn.weight, bn.bias, bn.eps, synced(bn))
+    update_running_stats(bn, mean, var, M)
+    return out.view(*nbr_idx.shape, D)
+
+
+def residual_max_mean_pool(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``max_mean_pool(relu(y + x))`` over the neighbour axis: the end of a residual block and
+    the pooling of an MLGA stage in one step. Shapes: ``[..., K, D]`` twice -> ``[..., D]``."""
+    if torch.is_grad_enabled() and (y.requires_grad or x.requires_grad):
+        K, D = y.shape[-2:]
+        out = _ResidualReluPool.apply(y.reshape(-1, K, D), x.expand_as(y).reshape(-1, K, D))
+        return out.reshape(*y.shape[:-2], D)
+    return max_mean_pool(y.add_(x).relu_() if not torch.is_grad_enabled() else (y + x).relu())
+
+
 def normalise_offsets(rel: torch.Tensor, mode: str = "std", eps: float = 1e-5) -> torch.Tensor:
     """Normalise neighbour offsets ``p_j - p_c`` (the ``Delta p_{c,j}`` of eq. 4).
 
@@ -36,11 +162,16 @@ def normalise_offsets(rel: torch.Tensor, mode: str = "std", eps: float = 1e-5) -
     Shapes: ``[B, G, K, 3] -> [B, G, K, 3]``.
     """
     if mode == "std":
-        std = rel.flatten(1).std(dim=1).view(-1, 1, 1, 1)
-        return rel / (std + eps)
+        return rel / offset_scale(rel, eps).view(-1, 1, 1, 1)
     if mode == "maxabs":
         return rel / (rel.abs().amax(-2, keepdim=True) + eps)
     raise ValueError(f"unknown offset normalisation {mode!r}; choose one of {OFFSET_NORMS}")
+
+
+def offset_scale(rel: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
+    """The ``std`` normaliser of :func:`normalise_offsets`: standard deviation of all offsets of
+    each cloud, plus ``eps``. Shapes: ``[B, G, K, 3] -> [B]``."""
+    return rel.flatten(1).std(dim=1) + eps
 
 
 class SpatialEncoding(nn.Module):
@@ -51,8 +182,8 @@ class SpatialEncoding(nn.Module):
     result as concatenating ``K`` copies, with ``1/K`` of the multiply-adds and no copies. With
     ``use_pose=False`` (spatial branch switched off) the PosE weighting is skipped.
 
-    Shapes: feat ``[B, N, C]``, ctr_idx ``[B, G]``, nbr_idx ``[B, G, K]``, offsets
-    ``[B, G, K, 3]`` -> ``[B, G, K, D]``.
+    Shapes: feat ``[B, N, C]``, ctr_idx ``[B, G]``, nbr_idx ``[B, G, K]``, PosE weights
+    ``PosE(dp)`` ``[B, G, K, D]`` (None without the PosE weighting) -> ``[B, G, K, D]``.
     """
 
     def __init__(self, in_dim: int, out_dim: int, alpha: float, beta: float, use_pose: bool = True):
@@ -69,25 +200,82 @@ class SpatialEncoding(nn.Module):
         ctr = gather(feat, ctr_idx) @ w_ctr.T
         return feat @ w_nbr.T, ctr if shift is None else ctr + shift
 
-    def encode(self, proj: torch.Tensor, ctr: torch.Tensor, nbr_idx: torch.Tensor,
-               offsets: torch.Tensor) -> torch.Tensor:
-        """Eq. 4 for the neighbourhoods ``nbr_idx [B, g, K]`` of centres ``ctr [B, g, D]``, from the
-        projections of :meth:`project`. Returns ``[B, g, K, D]``."""
-        bn = self.linear.bn
-        f = gather(proj, nbr_idx)
-        if bn.training:
-            f = f + ctr.unsqueeze(-2)
-            f = batch_norm_rows(f.reshape(-1, self.out_dim), bn, relu=True).reshape(f.shape)
-        else:
-            f = f.add_(ctr.unsqueeze(-2)).relu_()
-        if not self.use_pose:
-            return f
-        w = pose(offsets, self.out_dim, self.alpha, self.beta)
-        return (f + w) * w if torch.is_grad_enabled() else f.add_(w).mul_(w)
+    def pose_source(self, xyz: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
+                    offset_norm: str = "std") -> tuple[str, torch.Tensor | None, torch.Tensor | None]:
+        """What the PosE weights of the normalised offsets are computed from.
 
-    def forward(self, feat: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
-                offsets: torch.Tensor) -> torch.Tensor:
-        return self.encode(*self.project(feat, ctr_idx), nbr_idx, offsets)
+        ``("table", t [B, N, 2D], t_ctr [B, G, 1, 2D])``: with the ``std`` normalisation (one scale
+        per cloud) and no gradient wanted for ``xyz``, :func:`~pointenet.ops.pose.pose_table` of
+        every point once (float64 trigonometry) and each offset's encoding by angle addition
+        (:func:`~pointenet.ops.pose.pose_difference`): more accurate than float32 sines of the
+        offsets, and two multiply-adds per channel instead of a sine or cosine.
+        ``("offsets", offsets [B, G, K, 3], None)``: the normalised offsets, encoded directly.
+        ``("none", None, None)``: no PosE weighting (spatial branch off).
+        """
+        if not self.use_pose:
+            return "none", None, None
+        rel = gather(xyz, nbr_idx) - gather(xyz, ctr_idx).unsqueeze(-2)
+        if offset_norm != "std" or (xyz.requires_grad and torch.is_grad_enabled()):
+            return "offsets", normalise_offsets(rel, offset_norm), None
+        scale = offset_scale(rel).to(torch.float64).view(-1, 1, 1)
+        table = pose_table(xyz.detach().to(torch.float64) / scale, self.out_dim, self.alpha, self.beta,
+                           dtype=xyz.dtype)
+        return "table", table, gather(table, ctr_idx).unsqueeze(-2)
+
+    def encode(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
+               offset_norm: str = "std", slices: list[slice] | None = None) -> Iterator[torch.Tensor]:
+        """Eq. 4 for the neighbourhoods ``nbr_idx[:, s]`` of each slice ``s`` of centres (all at once
+        by default): xyz ``[B, N, 3]``, feat ``[B, N, C]`` -> one ``[B, g, K, D]`` per slice.
+
+        Without gradients the projections and the PosE table travel in one gather per slice and
+        every step works in place on that buffer (rows of ``3D``; the result is a strided view).
+        """
+        D, bn = self.out_dim, self.linear.bn
+        proj, ctr = self.project(feat, ctr_idx)
+        kind, src, src_ctr = self.pose_source(xyz, ctr_idx, nbr_idx, offset_norm)
+        if fused_training(bn, nbr_idx.numel()) and not (kind == "offsets" and src.requires_grad):
+            yield encode_train(proj, ctr, nbr_idx, self._weights(kind, src, src_ctr, nbr_idx), bn)
+            return
+        fused = not torch.is_grad_enabled() and not bn.training
+        if fused and kind == "table":
+            proj = torch.cat([proj, src], -1)
+        for s in slices or [slice(None)]:
+            g = gather(proj, nbr_idx[:, s])
+            f = g[..., :D]
+            if bn.training:
+                f = batch_norm_rows((f + ctr[:, s].unsqueeze(-2)).reshape(-1, D), bn, relu=True).reshape(f.shape)
+            else:
+                f = f.add_(ctr[:, s].unsqueeze(-2)).relu_() if fused else (f + ctr[:, s].unsqueeze(-2)).relu()
+            if kind == "none":
+                yield f
+                continue
+            if kind == "offsets":
+                w = pose(src[:, s], D, self.alpha, self.beta)
+            elif fused:
+                w = pose_difference(g[..., D:], src_ctr[:, s], out=g[..., D:2 * D])
+            else:
+                w = pose_difference(gather(src, nbr_idx[:, s]), src_ctr[:, s])
+            yield f.add_(w).mul_(w) if fused else (f + w) * w
+
+    def _weights(self, kind: str, src: torch.Tensor | None, src_ctr: torch.Tensor | None,
+                 nbr_idx: torch.Tensor) -> torch.Tensor | None:
+        """All PosE weights ``[B, G, K, D]`` from :meth:`pose_source`, table lookups in blocks."""
+        if kind == "none":
+            return None
+        if kind == "offsets":
+            return pose(src, self.out_dim, self.alpha, self.beta)
+        B, G, K = nbr_idx.shape
+        w = src.new_empty(B, G, K, self.out_dim)
+        step = max(1, _POOL_CHUNK_BYTES // (src.element_size() * B * K * self.out_dim))
+        with torch.no_grad():
+            for s in range(0, G, step):
+                pose_difference(gather(src, nbr_idx[:, s:s + step]), src_ctr[:, s:s + step], out=w[:, s:s + step])
+        return w
+
+    def forward(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor,
+                nbr_idx: torch.Tensor, offset_norm: str = "std") -> torch.Tensor:
+        """Eq. 4 for every neighbourhood: xyz ``[B, N, 3]``, feat ``[B, N, C]`` -> ``[B, G, K, D]``."""
+        return next(self.encode(xyz, feat, ctr_idx, nbr_idx, offset_norm))
 
 
 class SurfaceEmbedding(nn.Module):
@@ -175,18 +363,25 @@ class MLGA(nn.Module):
         step = max(1, self.chunk_bytes // (4 * B * K * self.cfg.out_dim))
         return [slice(i, i + step) for i in range(0, G, step)]
 
+    def _pool(self, f: torch.Tensor) -> torch.Tensor:
+        """The residual blocks and the max + mean pooling: ``[B, g, K, D] -> [B, g, D]``."""
+        if not len(self.blocks):
+            return max_mean_pool(f)
+        for block in self.blocks[:-1]:
+            f = block(f)
+        last = self.blocks[-1]
+        return residual_max_mean_pool(last.branch(f), f)
+
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor,
                 nbr_idx: torch.Tensor) -> torch.Tensor:
         """Args: xyz ``[B, N, 3]``, feat ``[B, N, C]``, ctr_idx ``[B, G]``, nbr_idx ``[B, G, K]``
         (nearest first). Returns ``[B, G, out_dim]``."""
-        ctr_xyz, nbr_xyz = gather(xyz, ctr_idx), gather(xyz, nbr_idx)
-        offsets = normalise_offsets(nbr_xyz - ctr_xyz.unsqueeze(-2), self.cfg.offset_norm)
-        proj, ctr = self.spatial.project(feat, ctr_idx)
-        f = torch.cat([max_mean_pool(self.blocks(self.spatial.encode(proj, ctr[:, s], nbr_idx[:, s], offsets[:, s])))
-                       for s in self._chunks(nbr_idx.shape)], 1)
+        encodings = self.spatial.encode(xyz, feat, ctr_idx, nbr_idx, self.cfg.offset_norm,
+                                        self._chunks(nbr_idx.shape))
+        f = torch.cat([self._pool(e) for e in encodings], 1)
         if not self.surface:
             return f
-        normal, curvature = normal_curvature(nbr_xyz[:, :, : self.cfg.surface_neighbours])
+        normal, curvature = normal_curvature(gather(xyz, nbr_idx[:, :, : self.cfg.surface_neighbours]))
         geo = {"normal": normal, "curvature": curvature}
         return self.aggregate([f] + [self.embed[b](geo[b]) for b in self.surface])
 
