@@ -151,6 +151,10 @@ def residual_max_mean_pool(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return max_mean_pool(y.add_(x).relu_() if not torch.is_grad_enabled() else (y + x).relu())
 
 
+def _tracing() -> bool:
+    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+
+
 def normalise_offsets(rel: torch.Tensor, mode: str = "std", eps: float = 1e-5) -> torch.Tensor:
     """Normalise neighbour offsets ``p_j - p_c`` (the ``Delta p_{c,j}`` of eq. 4).
 
@@ -236,7 +240,7 @@ class SpatialEncoding(nn.Module):
         if fused_training(bn, nbr_idx.numel()) and not (kind == "offsets" and src.requires_grad):
             yield encode_train(proj, ctr, nbr_idx, self._weights(kind, src, src_ctr, nbr_idx), bn)
             return
-        fused = not torch.is_grad_enabled() and not bn.training
+        fused = not (torch.is_grad_enabled() or bn.training or _tracing())  # (no out= ops in exports)
         if fused and kind == "table":
             proj = torch.cat([proj, src], -1)
         for s in slices or [slice(None)]:

@@ -32,32 +32,50 @@ def sym3_eigh(m: torch.Tensor, sweeps: int = JACOBI_SWEEPS) -> tuple[torch.Tenso
     Plain tensor ops only (no LAPACK call), so it runs batched on any device and exports to
     ONNX and TorchScript; ``torch.linalg.eigh`` has no ONNX counterpart.
 
+    Structure of arrays: the six unique entries of ``A`` (diagonal ``d[i] = A_ii``, off-diagonal
+    ``o[r] = A_pq`` with ``{p, q, r} = {0, 1, 2}``) are separate ``[...]`` tensors and the
+    eigenvector columns ``v[j]`` separate ``[3, ...]`` tensors, so a rotation is a few dozen
+    elementwise ops instead of batched 3x3 matmuls. The rotation in the ``(p, q)`` plane with
+    ``t = tan(phi) = sign(tau) / (|tau| + sqrt(tau^2 + 1))``, ``tau = (A_qq - A_pp) / (2 A_pq)``
+    (``|phi| <= pi/4``; no rotation where ``|A_pq| < 1e-30``), ``c = cos(phi)``, ``s = sin(phi)``,
+    zeroes ``A_pq`` by the classic update::
+
+        A_pp -= t A_pq,   A_qq += t A_pq,   A_pq = 0,
+        (A_rp, A_rq) <- (c A_rp - s A_rq,  s A_rp + c A_rq),
+        (v_p, v_q)   <- (c v_p - s v_q,  s v_p + c v_q).
+
     Args:
-        m: ``[..., 3, 3]`` symmetric matrices.
+        m: ``[..., 3, 3]`` symmetric matrices (only the upper triangle is read).
 
     Returns:
         ``(eigenvalues [..., 3] ascending, eigenvectors [..., 3, 3] as columns)``.
     """
-    eye = torch.eye(3, dtype=m.dtype, device=m.device)
-    a, v = m, eye.expand_as(m)
+    d = [m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]]  # indexing: torch.diagonal exports badly to ONNX (float64)
+    o = [m[..., 1, 2], m[..., 0, 2], m[..., 0, 1]]
+    one, zero = torch.ones_like(d[0]), torch.zeros_like(d[0])
+    v = [torch.stack([one if i == j else zero for i in range(3)]) for j in range(3)]  # identity
     for _ in range(sweeps):
-        for p, q in ((0, 1), (0, 2), (1, 2)):
-            # the rotation that zeroes a[p, q]: t = tan(phi), |phi| <= pi/4 (no trig functions)
-            apq = a[..., p, q]
+        for p, q, r in ((0, 1, 2), (0, 2, 1), (1, 2, 0)):
+            apq = o[r]
             small = apq.abs() < 1e-30
-            tau = (a[..., q, q] - a[..., p, p]) / (2 * torch.where(small, torch.ones_like(apq), apq))
-            t = torch.where(tau >= 0, 1.0, -1.0).to(m.dtype) / (tau.abs() + torch.sqrt(tau * tau + 1))
-            t = torch.where(small, torch.zeros_like(t), t)
-            c = torch.rsqrt(t * t + 1)[..., None, None]
-            s = t[..., None, None] * c
-            diag = eye[p].outer(eye[p]) + eye[q].outer(eye[q])  # rotation in the (p, q) plane
-            skew = eye[p].outer(eye[q]) - eye[q].outer(eye[p])
-            rot = eye + (c - 1) * diag + s * skew
-            a = rot.transpose(-1, -2) @ a @ rot
-            v = v @ rot
-    evals = (a * eye).sum(-1)  # the diagonal (torch.diagonal exports badly to ONNX for float64)
-    evals, order = torch.topk(evals, 3, dim=-1, largest=False, sorted=True)
-    return evals, v.gather(-1, order.unsqueeze(-2).expand_as(v))
+            tau = (d[q] - d[p]) / (2 * torch.where(small, one, apq))
+            sgn = (torch.sign(tau) + 0.5).sign()  # sign with sign(0) = 1; faster than torch.where
+            t = torch.where(small, zero, sgn / (tau.abs() + torch.sqrt(tau * tau + 1)))
+            c = torch.rsqrt(t * t + 1)
+            s = t * c
+            d[p], d[q], o[r] = d[p] - t * apq, d[q] + t * apq, zero
+            # (A_rp, A_rq) = (o[q], o[p]); after the first rotation one of them is the exact zero
+            # left by the previous one: skip its products (same result, fewer ops)
+            if o[p] is zero:
+                o[q], o[p] = c * o[q], s * o[q]
+            elif o[q] is zero:
+                o[q], o[p] = -s * o[p], c * o[p]
+            else:
+                o[q], o[p] = c * o[q] - s * o[p], s * o[q] + c * o[p]
+            v[p], v[q] = c * v[p] - s * v[q], s * v[p] + c * v[q]
+    evals, order = torch.topk(torch.stack(d, -1), 3, dim=-1, largest=False, sorted=True)
+    vecs = torch.stack(v, -1).movedim(0, -2)  # [..., 3, 3], v[j] in column j
+    return evals, vecs.gather(-1, order.unsqueeze(-2).expand_as(vecs))
 
 
 def normal_curvature(nbr_xyz: torch.Tensor, eps: float = 1e-9) -> tuple[torch.Tensor, torch.Tensor]:

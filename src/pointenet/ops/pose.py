@@ -81,7 +81,7 @@ def pose_difference(t_nbr: torch.Tensor, t_ctr: torch.Tensor, out: torch.Tensor 
     D = t_nbr.shape[-1] // 2
     ctr = t_ctr.unflatten(-1, (2, 3, 2, -1))  # [..., pose | swapped, coordinate, sin | cos, F]
     cos_c, sin_c = ctr[..., 1, :, :1, :], ctr[..., 0, :, :1, :]
-    a = cos_c.expand(*cos_c.shape[:-2], 2, cos_c.shape[-1]).flatten(-3)    # [cos_c, cos_c]
+    a = torch.cat([cos_c, cos_c], -2).flatten(-3)                             # [cos_c, cos_c]
     b = torch.cat([-sin_c, sin_c], -2).flatten(-3)                            # [-sin_c, sin_c]
     if out is None:
         return t_nbr[..., :D] * a + t_nbr[..., D:] * b
