@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from pointenet.models import create_model
-from pointenet.nn import SpatialEncoding
+from pointenet.nn import SpatialEncoding, normalise_offsets
 from pointenet.ops import gather, pose
 
 SMALL = dict(num_classes=5, num_points=256, embed_dim=12, k=8, reducers=(2, 2, 2), dim_expansion=(2, 2, 1),
@@ -45,14 +45,18 @@ def test_spatial_encoding_matches_literal_eq4():
     with torch.no_grad():
         enc.linear.bn.running_mean.uniform_(-1, 1)
         enc.linear.bn.running_var.uniform_(0.5, 2)
-    feat, ctr = torch.rand(2, 30, 6), torch.randint(0, 30, (2, 10))
-    nbr, offsets = torch.randint(0, 30, (2, 10, 5)), torch.rand(2, 10, 5, 3)
+    feat, ctr, xyz = torch.rand(2, 30, 6), torch.randint(0, 30, (2, 10)), torch.rand(2, 30, 3)
+    nbr = torch.randint(0, 30, (2, 10, 5))
+    xyz64 = xyz.double()  # the oracle's PosE in float64 (float32 sines of the offsets lose ~1e-5)
+    offsets = normalise_offsets(gather(xyz64, nbr) - gather(xyz64, ctr).unsqueeze(-2))
     cat = torch.cat([gather(feat, nbr), gather(feat, ctr).unsqueeze(2).expand(-1, -1, 5, -1)], -1)
     lin = enc.linear
     f = torch.relu(lin.bn(lin.linear(cat.reshape(-1, 12))).reshape(2, 10, 5, 12))
-    w = pose(offsets, 12, 1000.0, 100.0)
+    w = pose(offsets, 12, 1000.0, 100.0).float()
+    w2 = pose(normalise_offsets(gather(xyz64, nbr) - gather(xyz64, ctr).unsqueeze(-2), "maxabs"), 12, 1000.0, 100.0).float()
     with torch.no_grad():
-        assert torch.allclose(enc(feat, ctr, nbr, offsets), (f + w) * w, atol=1e-5)
+        assert torch.allclose(enc(xyz, feat, ctr, nbr), (f + w) * w, atol=1e-5)
+        assert torch.allclose(enc(xyz, feat, ctr, nbr, "maxabs"), (f + w2) * w2, atol=1e-5)
 
 
 @pytest.mark.parametrize("branches,aggregation", [

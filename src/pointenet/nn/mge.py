@@ -8,7 +8,8 @@ from typing import Iterator
 import torch
 from torch import nn
 
-from ..ops import farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_table
+from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_factors,
+                   pose_table)
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats,
                      batch_norm_rows, folded, fused_training, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
@@ -127,13 +128,20 @@ class _SpatialEncodingTrain(torch.autograd.Function):
         return dproj, dctr, None, None, dweight, dbias, None, None
 
 
+def _flat_rows(nbr_idx: torch.Tensor, N: int) -> torch.Tensor:
+    """Neighbour indices ``[B, G, K]`` into ``N`` points per cloud as rows of the flattened
+    ``[B * N, ...]`` point tensor: ``[B * G, K]``."""
+    B = nbr_idx.shape[0]
+    return (nbr_idx + torch.arange(B, device=nbr_idx.device).view(B, 1, 1) * N).flatten(0, 1)
+
+
 def encode_train(proj: torch.Tensor, ctr: torch.Tensor, nbr_idx: torch.Tensor, w: torch.Tensor | None,
                  bn: nn.BatchNorm1d) -> torch.Tensor:
     """Eq. 4 in training mode, ``(relu(BN(proj_j + ctr_c)) + w) * w``, by
     :class:`_SpatialEncodingTrain`. Shapes: proj ``[B, N, D]``, ctr ``[B, G, D]``, nbr_idx
     ``[B, G, K]``, w ``[B, G, K, D]`` (no gradient) or None -> ``[B, G, K, D]``."""
     B, N, D = proj.shape
-    rows = (nbr_idx + torch.arange(B, device=nbr_idx.device).view(B, 1, 1) * N).flatten(0, 1)
+    rows = _flat_rows(nbr_idx, N)
     flat_w = None if w is None else w.reshape(-1, *w.shape[-2:])
     out, mean, var, M = _SpatialEncodingTrain.apply(proj.reshape(B * N, D), ctr.reshape(-1, D), rows, flat_w,
                                                     bn.weight, bn.bias, bn.eps, synced(bn))
@@ -208,11 +216,12 @@ class SpatialEncoding(nn.Module):
                     offset_norm: str = "std") -> tuple[str, torch.Tensor | None, torch.Tensor | None]:
         """What the PosE weights of the normalised offsets are computed from.
 
-        ``("table", t [B, N, 2D], t_ctr [B, G, 1, 2D])``: with the ``std`` normalisation (one scale
+        ``("table", t [B, N, 2D], (a, b))``, ``a, b [B, G, 1, D]``: with the ``std`` normalisation (one scale
         per cloud) and no gradient wanted for ``xyz``, :func:`~pointenet.ops.pose.pose_table` of
         every point once (float64 trigonometry) and each offset's encoding by angle addition
         (:func:`~pointenet.ops.pose.pose_difference`): more accurate than float32 sines of the
-        offsets, and two multiply-adds per channel instead of a sine or cosine.
+        offsets, and two multiply-adds per channel instead of a sine or cosine (``a, b``: the
+        centres' :func:`~pointenet.ops.pose.pose_factors`).
         ``("offsets", offsets [B, G, K, 3], None)``: the normalised offsets, encoded directly.
         ``("none", None, None)``: no PosE weighting (spatial branch off).
         """
@@ -224,15 +233,14 @@ class SpatialEncoding(nn.Module):
         scale = offset_scale(rel).to(torch.float64).view(-1, 1, 1)
         table = pose_table(xyz.detach().to(torch.float64) / scale, self.out_dim, self.alpha, self.beta,
                            dtype=xyz.dtype)
-        return "table", table, gather(table, ctr_idx).unsqueeze(-2)
+        return "table", table, pose_factors(gather(table, ctr_idx).unsqueeze(-2))
 
     def encode(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
                offset_norm: str = "std", slices: list[slice] | None = None) -> Iterator[torch.Tensor]:
         """Eq. 4 for the neighbourhoods ``nbr_idx[:, s]`` of each slice ``s`` of centres (all at once
         by default): xyz ``[B, N, 3]``, feat ``[B, N, C]`` -> one ``[B, g, K, D]`` per slice.
 
-        Without gradients the projections and the PosE table travel in one gather per slice and
-        every step works in place on that buffer (rows of ``3D``; the result is a strided view).
+        Without gradients every step after the gathers works in place.
         """
         D, bn = self.out_dim, self.linear.bn
         proj, ctr = self.project(feat, ctr_idx)
@@ -241,11 +249,8 @@ class SpatialEncoding(nn.Module):
             yield encode_train(proj, ctr, nbr_idx, self._weights(kind, src, src_ctr, nbr_idx), bn)
             return
         fused = not (torch.is_grad_enabled() or bn.training or _tracing())  # (no out= ops in exports)
-        if fused and kind == "table":
-            proj = torch.cat([proj, src], -1)
         for s in slices or [slice(None)]:
-            g = gather(proj, nbr_idx[:, s])
-            f = g[..., :D]
+            f = gather(proj, nbr_idx[:, s])
             if bn.training:
                 f = batch_norm_rows((f + ctr[:, s].unsqueeze(-2)).reshape(-1, D), bn, relu=True).reshape(f.shape)
             else:
@@ -255,10 +260,9 @@ class SpatialEncoding(nn.Module):
                 continue
             if kind == "offsets":
                 w = pose(src[:, s], D, self.alpha, self.beta)
-            elif fused:
-                w = pose_difference(g[..., D:], src_ctr[:, s], out=g[..., D:2 * D])
             else:
-                w = pose_difference(gather(src, nbr_idx[:, s]), src_ctr[:, s])
+                t, factors = gather(src, nbr_idx[:, s]), (src_ctr[0][:, s], src_ctr[1][:, s])
+                w = pose_difference(t, factors, out=t[..., :D] if fused else None)
             yield f.add_(w).mul_(w) if fused else (f + w) * w
 
     def _weights(self, kind: str, src: torch.Tensor | None, src_ctr: torch.Tensor | None,
@@ -268,13 +272,16 @@ class SpatialEncoding(nn.Module):
             return None
         if kind == "offsets":
             return pose(src, self.out_dim, self.alpha, self.beta)
-        B, G, K = nbr_idx.shape
-        w = src.new_empty(B, G, K, self.out_dim)
-        step = max(1, _POOL_CHUNK_BYTES // (src.element_size() * B * K * self.out_dim))
+        B, N, D2 = src.shape
+        rows, table = _flat_rows(nbr_idx, N), src.reshape(B * N, D2)
+        a, b = (f.reshape(rows.shape[0], 1, -1) for f in src_ctr)
+        w = src.new_empty(*rows.shape, D2 // 2)
+        step = max(1, _POOL_CHUNK_BYTES // (src.element_size() * rows.shape[1] * D2))
         with torch.no_grad():
-            for s in range(0, G, step):
-                pose_difference(gather(src, nbr_idx[:, s:s + step]), src_ctr[:, s:s + step], out=w[:, s:s + step])
-        return w
+            for s in range(0, rows.shape[0], step):
+                t = table.index_select(0, rows[s:s + step].reshape(-1)).view(-1, rows.shape[1], D2)
+                pose_difference(t, (a[s:s + step], b[s:s + step]), out=w[s:s + step])
+        return w.view(*nbr_idx.shape, -1)
 
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor,
                 nbr_idx: torch.Tensor, offset_norm: str = "std") -> torch.Tensor:

@@ -61,7 +61,16 @@ def pose_table(x: torch.Tensor, out_dim: int, alpha: float = 1000.0, beta: float
     out[..., 1, :, 0, :], out[..., 1, :, 1, :] = cos, sin
     return out.flatten(-4)
 
-def pose_difference(t_nbr: torch.Tensor, t_ctr: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+def pose_factors(t_ctr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-centre factors of :func:`pose_difference`: ``[cos_c, cos_c]`` and ``[-sin_c, sin_c]``
+    per coordinate. Shapes: ``[..., 2D] -> ([..., D], [..., D])``."""
+    ctr = t_ctr.unflatten(-1, (2, 3, 2, -1))  # [..., pose | swapped, coordinate, sin | cos, F]
+    cos_c, sin_c = ctr[..., 1, :, :1, :], ctr[..., 0, :, :1, :]
+    return torch.cat([cos_c, cos_c], -2).flatten(-3), torch.cat([-sin_c, sin_c], -2).flatten(-3)
+
+
+def pose_difference(t_nbr: torch.Tensor, t_ctr: torch.Tensor | tuple[torch.Tensor, torch.Tensor],
+                    out: torch.Tensor | None = None) -> torch.Tensor:
     """PosE of a difference ``x_j - x_c`` from the tables of each term, by angle addition.
 
     ``sin(a - b) = sin a cos b - cos a sin b`` and ``cos(a - b) = cos a cos b + sin a sin b``: with
@@ -71,18 +80,15 @@ def pose_difference(t_nbr: torch.Tensor, t_ctr: torch.Tensor, out: torch.Tensor 
 
     Args:
         t_nbr: ``[..., K, 2D]`` tables of the neighbours (``pose_table(x_j)``).
-        t_ctr: ``[..., 1, 2D]`` (or broadcastable) tables of the centres (``pose_table(x_c)``).
-        out: optional ``[..., K, D]`` buffer to write into (no gradients then); it may be
-            ``t_nbr[..., :D]`` itself.
+        t_ctr: ``[..., 1, 2D]`` (or broadcastable) tables of the centres (``pose_table(x_c)``), or
+            their :func:`pose_factors` computed beforehand.
+        out: optional ``[..., K, D]`` buffer to write into (no gradients then).
 
     Returns:
         ``[..., K, D]`` equal to ``pose(x_j - x_c)`` up to the rounding of the tables.
     """
+    a, b = t_ctr if isinstance(t_ctr, tuple) else pose_factors(t_ctr)
     D = t_nbr.shape[-1] // 2
-    ctr = t_ctr.unflatten(-1, (2, 3, 2, -1))  # [..., pose | swapped, coordinate, sin | cos, F]
-    cos_c, sin_c = ctr[..., 1, :, :1, :], ctr[..., 0, :, :1, :]
-    a = torch.cat([cos_c, cos_c], -2).flatten(-3)                             # [cos_c, cos_c]
-    b = torch.cat([-sin_c, sin_c], -2).flatten(-3)                            # [-sin_c, sin_c]
     if out is None:
         return t_nbr[..., :D] * a + t_nbr[..., D:] * b
     return torch.mul(t_nbr[..., :D], a, out=out).addcmul_(t_nbr[..., D:], b)
