@@ -23,6 +23,12 @@ def _row_chunks(x: torch.Tensor) -> range:
     return range(0, x.shape[0], max(256, _CHUNK_BYTES // (x.element_size() * x.shape[1])))
 
 
+def relu_grad(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``grad`` where ``x > 0``, else 0: the backward of ReLU at ``x`` (or at its output), in one
+    kernel (a boolean mask times ``grad`` costs a comparison, a dtype copy and a product)."""
+    return torch.ops.aten.threshold_backward(grad, x, 0)
+
+
 def _block_stats(blocks: Iterable[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Column sums, sums of squared deviations from the column means, and row count of the row
     blocks ``[m, C]`` of one tensor, in one pass: each block's own statistics (in cache), merged
@@ -105,7 +111,7 @@ class _TrainBatchNormAct(torch.autograd.Function):
         chunks = _row_chunks(x)
 
         def masked(blk):  # the ReLU mask, applied block by block in cache
-            return grad[blk] * (y[blk] > 0) if ctx.relu else grad[blk]
+            return relu_grad(grad[blk], y[blk]) if ctx.relu else grad[blk]
         gsum, gx = torch.zeros_like(mean), torch.zeros_like(mean)
         for s in chunks:
             blk = slice(s, s + chunks.step)

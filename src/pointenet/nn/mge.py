@@ -11,7 +11,7 @@ from torch import nn
 from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_factors,
                    pose_table)
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats,
-                     batch_norm_rows, folded, fused_training, synced, update_running_stats)
+                     batch_norm_rows, folded, fused_training, relu_grad, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -59,7 +59,7 @@ class _ResidualReluPool(torch.autograd.Function):
             blk = slice(s, s + ctx.step)
             g = grad[blk].unsqueeze(1)
             buf = (g / K).expand(-1, K, -1).contiguous().scatter_add_(1, arg[blk].unsqueeze(1), g)
-            torch.mul(buf, (y[blk] + x[blk]) > 0, out=dy[blk])
+            dy[blk] = relu_grad(buf, y[blk] + x[blk])
         return dy, dy
 
 
@@ -111,7 +111,7 @@ class _SpatialEncodingTrain(torch.autograd.Function):
 
         def masked(b, u):  # d out / d BN-output, in cache
             g = grad[b] if w is None else grad[b] * w[b]
-            return g.mul_(torch.addcmul(shift, u, scale) > 0)
+            return relu_grad(g, torch.addcmul(shift, u, scale))
         gsum, gx = torch.zeros_like(mean), torch.zeros_like(mean)
         for b in ctx.blocks:
             u = ctx.summed(b)
@@ -236,36 +236,49 @@ class SpatialEncoding(nn.Module):
         return "table", table, pose_factors(gather(table, ctr_idx).unsqueeze(-2))
 
     def encode(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
-               offset_norm: str = "std", slices: list[slice] | None = None) -> Iterator[torch.Tensor]:
-        """Eq. 4 for the neighbourhoods ``nbr_idx[:, s]`` of each slice ``s`` of centres (all at once
-        by default): xyz ``[B, N, 3]``, feat ``[B, N, C]`` -> one ``[B, g, K, D]`` per slice.
+               offset_norm: str = "std", block_rows: int | None = None) -> Iterator[torch.Tensor]:
+        """Eq. 4 for every neighbourhood, in blocks of ``block_rows`` consecutive centres of the
+        flattened ``[B * G]`` centres (all at once by default): xyz ``[B, N, 3]``, feat
+        ``[B, N, C]`` -> ``[m, K, D]`` blocks of the ``[B * G, K, D]`` encodings, in order.
 
-        Without gradients every step after the gathers works in place.
+        A block's centres belong to one or two clouds, so its gathers read a cloud's rows, which
+        stay in cache. Without gradients every step after the gathers works in place.
         """
         D, bn = self.out_dim, self.linear.bn
+        B, N = xyz.shape[:2]
         proj, ctr = self.project(feat, ctr_idx)
         kind, src, src_ctr = self.pose_source(xyz, ctr_idx, nbr_idx, offset_norm)
         if fused_training(bn, nbr_idx.numel()) and not (kind == "offsets" and src.requires_grad):
-            yield encode_train(proj, ctr, nbr_idx, self._weights(kind, src, src_ctr, nbr_idx), bn)
+            yield encode_train(proj, ctr, nbr_idx, self._weights(kind, src, src_ctr, nbr_idx), bn).flatten(0, 1)
             return
         fused = not (torch.is_grad_enabled() or bn.training or _tracing())  # (no out= ops in exports)
-        for s in slices or [slice(None)]:
-            f = gather(proj, nbr_idx[:, s])
+        rows, K = _flat_rows(nbr_idx, N), nbr_idx.shape[-1]
+        proj, ctr = proj.reshape(B * N, D), ctr.reshape(-1, 1, D)
+        if kind == "table":
+            src, src_ctr = src.reshape(B * N, -1), tuple(f.reshape(-1, 1, D) for f in src_ctr)
+        elif kind == "offsets":
+            src = src.flatten(0, 1)
+        step = block_rows or rows.shape[0]
+        for s in range(0, rows.shape[0], step):
+            blk = slice(s, s + step)
+            idx = rows[blk].reshape(-1)
+            f = proj.index_select(0, idx).view(-1, K, D) if not proj.requires_grad or not torch.is_grad_enabled() \
+                else gather(proj.unsqueeze(0), idx.unsqueeze(0)).view(-1, K, D)
             if bn.training:
-                f = batch_norm_rows((f + ctr[:, s].unsqueeze(-2)).reshape(-1, D), bn, relu=True).reshape(f.shape)
+                f = batch_norm_rows((f + ctr[blk]).reshape(-1, D), bn, relu=True).view(-1, K, D)
             else:
-                f = f.add_(ctr[:, s].unsqueeze(-2)).relu_() if fused else (f + ctr[:, s].unsqueeze(-2)).relu()
+                f = f.add_(ctr[blk]).relu_() if fused else (f + ctr[blk]).relu()
             if kind == "none":
                 yield f
                 continue
             if kind == "offsets":
-                w = pose(src[:, s], D, self.alpha, self.beta)
+                w = pose(src[blk], D, self.alpha, self.beta)
             else:
-                t, factors = gather(src, nbr_idx[:, s]), (src_ctr[0][:, s], src_ctr[1][:, s])
-                w = pose_difference(t, factors, out=t[..., :D] if fused else None)
+                t = src.index_select(0, idx).view(-1, K, 2 * D)
+                w = pose_difference(t, (src_ctr[0][blk], src_ctr[1][blk]), out=t[..., :D] if fused else None)
             yield f.add_(w).mul_(w) if fused else (f + w) * w
 
-    def _weights(self, kind: str, src: torch.Tensor | None, src_ctr: torch.Tensor | None,
+    def _weights(self, kind: str, src: torch.Tensor | None, src_ctr: tuple[torch.Tensor, torch.Tensor] | None,
                  nbr_idx: torch.Tensor) -> torch.Tensor | None:
         """All PosE weights ``[B, G, K, D]`` from :meth:`pose_source`, table lookups in blocks."""
         if kind == "none":
@@ -286,7 +299,7 @@ class SpatialEncoding(nn.Module):
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor,
                 nbr_idx: torch.Tensor, offset_norm: str = "std") -> torch.Tensor:
         """Eq. 4 for every neighbourhood: xyz ``[B, N, 3]``, feat ``[B, N, C]`` -> ``[B, G, K, D]``."""
-        return next(self.encode(xyz, feat, ctr_idx, nbr_idx, offset_norm))
+        return next(self.encode(xyz, feat, ctr_idx, nbr_idx, offset_norm)).view(*nbr_idx.shape, -1)
 
 
 class SurfaceEmbedding(nn.Module):
@@ -367,15 +380,14 @@ class MLGA(nn.Module):
     #: neighbourhood is independent once the batch norms are folded).
     chunk_bytes = 1 << 21
 
-    def _chunks(self, shape: torch.Size) -> list[slice]:
-        B, G, K = shape
+    def _block_rows(self, K: int) -> int | None:
+        """Centres per block in eval mode (None: all at once)."""
         if self.training or torch.is_grad_enabled():
-            return [slice(0, G)]
-        step = max(1, self.chunk_bytes // (4 * B * K * self.cfg.out_dim))
-        return [slice(i, i + step) for i in range(0, G, step)]
+            return None
+        return max(1, self.chunk_bytes // (4 * K * self.cfg.out_dim))
 
     def _pool(self, f: torch.Tensor) -> torch.Tensor:
-        """The residual blocks and the max + mean pooling: ``[B, g, K, D] -> [B, g, D]``."""
+        """The residual blocks and the max + mean pooling: ``[..., K, D] -> [..., D]``."""
         if not len(self.blocks):
             return max_mean_pool(f)
         for block in self.blocks[:-1]:
@@ -388,8 +400,8 @@ class MLGA(nn.Module):
         """Args: xyz ``[B, N, 3]``, feat ``[B, N, C]``, ctr_idx ``[B, G]``, nbr_idx ``[B, G, K]``
         (nearest first). Returns ``[B, G, out_dim]``."""
         encodings = self.spatial.encode(xyz, feat, ctr_idx, nbr_idx, self.cfg.offset_norm,
-                                        self._chunks(nbr_idx.shape))
-        f = torch.cat([self._pool(e) for e in encodings], 1)
+                                        self._block_rows(nbr_idx.shape[-1]))
+        f = torch.cat([self._pool(e) for e in encodings], 0).view(*ctr_idx.shape, -1)
         if not self.surface:
             return f
         normal, curvature = normal_curvature(gather(xyz, nbr_idx[:, :, : self.cfg.surface_neighbours]))
