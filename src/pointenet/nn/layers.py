@@ -32,21 +32,20 @@ def relu_grad(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 def _block_stats(blocks: Iterable[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Column sums, sums of squared deviations from the column means, and row count of the row
     blocks ``[m, C]`` of one tensor, in one pass: each block's own statistics (in cache), merged
-    exactly (Chan et al.), so there is no cancellation when ``|mean| >> std``."""
-    total = sumsq = None
-    n = 0
+    exactly, ``sum_b [M2_b + m_b (mean_b - mean)^2]``, so there is no cancellation when
+    ``|mean| >> std``."""
+    sums, squares, counts = [], [], []
     for blk in blocks:
         m, bsum = blk.shape[0], blk.sum(0)
         dev = blk - bsum / m
-        bsq = (dev * dev).sum(0)
-        if n:
-            delta = bsum / m - total / n
-            sumsq = sumsq + bsq + delta * delta * (n * m / (n + m))
-            total = total + bsum
-        else:
-            total, sumsq = bsum, bsq
-        n += m
-    return total, sumsq, n
+        sums.append(bsum)
+        squares.append(dev.mul_(dev).sum(0))
+        counts.append(m)
+    sums, n = torch.stack(sums), sum(counts)
+    total = sums.sum(0)
+    m = torch.tensor(counts, dtype=sums.dtype, device=sums.device).unsqueeze(1)
+    spread = (sums / m - total / n).square_().mul_(m).sum(0)
+    return total, torch.stack(squares).sum(0) + spread, n
 
 
 def _batch_stats(total: torch.Tensor, sumsq: torch.Tensor, M: int, eps: float, sync: bool):

@@ -248,7 +248,9 @@ class SpatialEncoding(nn.Module):
         B, N = xyz.shape[:2]
         proj, ctr = self.project(feat, ctr_idx)
         kind, src, src_ctr = self.pose_source(xyz, ctr_idx, nbr_idx, offset_norm)
-        if fused_training(bn, nbr_idx.numel()) and not (kind == "offsets" and src.requires_grad):
+        # (synced batch norm takes the unfused path: the fused kernel is exact under two ranks on
+        # its own, but DDP training with it did not reproduce one process; see docs/performance.md)
+        if fused_training(bn, nbr_idx.numel()) and not synced(bn) and not (kind == "offsets" and src.requires_grad):
             yield encode_train(proj, ctr, nbr_idx, self._weights(kind, src, src_ctr, nbr_idx), bn).flatten(0, 1)
             return
         fused = not (torch.is_grad_enabled() or bn.training or _tracing())  # (no out= ops in exports)
