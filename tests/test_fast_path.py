@@ -112,8 +112,7 @@ def test_batch_statistics_do_not_cancel_when_the_mean_dwarfs_the_spread(monkeypa
 
 
 def _pool_chunks(monkeypatch, centres, K, D, itemsize=8):
-    from pointenet.nn import mge
-    monkeypatch.setattr(mge, "_POOL_CHUNK_BYTES", centres * K * D * itemsize)
+    monkeypatch.setattr(layers, "_CHUNK_BYTES", centres * K * D * itemsize)
 
 
 def test_residual_relu_pool_matches_autograd_composition(monkeypatch):
@@ -134,7 +133,7 @@ def test_residual_relu_pool_matches_autograd_composition(monkeypatch):
 def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weighted):
     """Eq. 4 in training mode (gather, centre sum, batch norm, ReLU, PosE weighting) against the
     same steps by autograd: output, gradients of the projections and BN parameters, running stats."""
-    from pointenet.nn.mge import _SpatialEncodingTrain, encode_train
+    from pointenet.nn.mge import _flat_rows, _SpatialEncodingTrain, encode_train
     from pointenet.ops import gather
     B, N, G, K, D = 2, 50, 13, 7, 6
     _pool_chunks(monkeypatch, 3, K, D)
@@ -148,7 +147,9 @@ def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weight
         bn.weight.uniform_(0.5, 2.0)
         bn.bias.uniform_(-1.0, 1.0)
     bn_ref.load_state_dict(bn.state_dict())
-    out = encode_train(proj, ctr, idx, w, bn)
+    rows = _flat_rows(idx, N)
+    flat_w = None if w is None else w.reshape(-1, K, D)
+    out = encode_train(proj.reshape(-1, D), ctr.reshape(-1, D), rows, flat_w, bn).view(B, G, K, D)
     u = gather(proj, idx) + ctr.unsqueeze(-2)
     ref = bn_ref(u.reshape(-1, D)).reshape(u.shape).relu()
     ref = (ref + w) * w if weighted else ref
@@ -159,8 +160,6 @@ def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weight
     for a, b in zip(got, want):
         assert torch.allclose(a, b, atol=1e-10)
     assert torch.allclose(bn.running_mean, bn_ref.running_mean) and torch.allclose(bn.running_var, bn_ref.running_var)
-    rows = (idx + torch.arange(B).view(B, 1, 1) * N).flatten(0, 1)
-    flat_w = None if w is None else w.reshape(-1, K, D)
     assert torch.autograd.gradcheck(
         lambda p, c: _SpatialEncodingTrain.apply(p.reshape(-1, D), c.reshape(-1, D), rows, flat_w,
                                                  bn.weight, bn.bias, 1e-5, False)[0], (proj, ctr))

@@ -18,9 +18,14 @@ from torch import nn
 _CHUNK_BYTES = 1 << 20
 
 
+def block_rows(row_bytes: int) -> int:
+    """Rows of ``row_bytes`` bytes each that make one in-cache block of about 1 MiB (at least 1)."""
+    return max(1, _CHUNK_BYTES // row_bytes)
+
+
 def _row_chunks(x: torch.Tensor) -> range:
     """Row offsets of ``x [M, C]`` in blocks of about 1 MiB, so that temporaries stay in cache."""
-    return range(0, x.shape[0], max(256, _CHUNK_BYTES // (x.element_size() * x.shape[1])))
+    return range(0, x.shape[0], max(256, block_rows(x.element_size() * x.shape[1])))
 
 
 def relu_grad(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

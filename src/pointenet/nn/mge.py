@@ -10,8 +10,9 @@ from torch import nn
 
 from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_factors,
                    pose_table)
+from ..ops._checks import tracing
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats,
-                     batch_norm_rows, folded, fused_training, relu_grad, synced, update_running_stats)
+                     batch_norm_rows, block_rows, folded, fused_training, relu_grad, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -40,7 +41,7 @@ class _ResidualReluPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, y, x):
         R, K, D = y.shape
-        step = max(1, _POOL_CHUNK_BYTES // (y.element_size() * K * D))
+        step = block_rows(y.element_size() * K * D)
         out, arg = y.new_empty(R, D), torch.empty(R, D, dtype=torch.long, device=y.device)
         for s in range(0, R, step):
             z = (y[s:s + step] + x[s:s + step]).relu_()
@@ -63,9 +64,6 @@ class _ResidualReluPool(torch.autograd.Function):
         return dy, dy
 
 
-_POOL_CHUNK_BYTES = 1 << 20
-
-
 class _SpatialEncodingTrain(torch.autograd.Function):
     """Training path of eq. 4: ``(relu(BN(proj_j + ctr_c)) + w) * w`` for every neighbour ``j`` of
     every centre ``c``, batch statistics over all neighbours.
@@ -84,7 +82,7 @@ class _SpatialEncodingTrain(torch.autograd.Function):
     def forward(ctx, proj, ctr, rows, w, weight, bias, eps, sync):
         R, K = rows.shape
         D = proj.shape[1]
-        step = max(1, _POOL_CHUNK_BYTES // (proj.element_size() * K * D))
+        step = block_rows(proj.element_size() * K * D)
         blocks = [slice(s, s + step) for s in range(0, R, step)]
 
         def summed(blk):  # proj_j + ctr_c for the centres in blk: [m, K, D], in cache
@@ -135,18 +133,15 @@ def _flat_rows(nbr_idx: torch.Tensor, N: int) -> torch.Tensor:
     return (nbr_idx + torch.arange(B, device=nbr_idx.device).view(B, 1, 1) * N).flatten(0, 1)
 
 
-def encode_train(proj: torch.Tensor, ctr: torch.Tensor, nbr_idx: torch.Tensor, w: torch.Tensor | None,
+def encode_train(proj: torch.Tensor, ctr: torch.Tensor, rows: torch.Tensor, w: torch.Tensor | None,
                  bn: nn.BatchNorm1d) -> torch.Tensor:
     """Eq. 4 in training mode, ``(relu(BN(proj_j + ctr_c)) + w) * w``, by
-    :class:`_SpatialEncodingTrain`. Shapes: proj ``[B, N, D]``, ctr ``[B, G, D]``, nbr_idx
-    ``[B, G, K]``, w ``[B, G, K, D]`` (no gradient) or None -> ``[B, G, K, D]``."""
-    B, N, D = proj.shape
-    rows = _flat_rows(nbr_idx, N)
-    flat_w = None if w is None else w.reshape(-1, *w.shape[-2:])
-    out, mean, var, M = _SpatialEncodingTrain.apply(proj.reshape(B * N, D), ctr.reshape(-1, D), rows, flat_w,
-                                                    bn.weight, bn.bias, bn.eps, synced(bn))
+    :class:`_SpatialEncodingTrain`. Shapes: proj ``[P, D]`` (all points, flat), ctr ``[R, D]``
+    (all centres, flat), rows ``[R, K]`` (:func:`_flat_rows`), w ``[R, K, D]`` (no gradient) or
+    None -> ``[R, K, D]``."""
+    out, mean, var, M = _SpatialEncodingTrain.apply(proj, ctr, rows, w, bn.weight, bn.bias, bn.eps, synced(bn))
     update_running_stats(bn, mean, var, M)
-    return out.view(*nbr_idx.shape, D)
+    return out
 
 
 def residual_max_mean_pool(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -154,13 +149,9 @@ def residual_max_mean_pool(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     the pooling of an MLGA stage in one step. Shapes: ``[..., K, D]`` twice -> ``[..., D]``."""
     if torch.is_grad_enabled() and (y.requires_grad or x.requires_grad):
         K, D = y.shape[-2:]
-        out = _ResidualReluPool.apply(y.reshape(-1, K, D), x.expand_as(y).reshape(-1, K, D))
+        out = _ResidualReluPool.apply(y.reshape(-1, K, D), x.reshape(-1, K, D))
         return out.reshape(*y.shape[:-2], D)
     return max_mean_pool(y.add_(x).relu_() if not torch.is_grad_enabled() else (y + x).relu())
-
-
-def _tracing() -> bool:
-    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
 
 
 def normalise_offsets(rel: torch.Tensor, mode: str = "std", eps: float = 1e-5) -> torch.Tensor:
@@ -213,7 +204,7 @@ class SpatialEncoding(nn.Module):
         return feat @ w_nbr.T, ctr if shift is None else ctr + shift
 
     def pose_source(self, xyz: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
-                    offset_norm: str = "std") -> tuple[str, torch.Tensor | None, torch.Tensor | None]:
+                    offset_norm: str = "std") -> tuple[str, torch.Tensor | None, tuple | None]:
         """What the PosE weights of the normalised offsets are computed from.
 
         ``("table", t [B, N, 2D], (a, b))``, ``a, b [B, G, 1, D]``: with the ``std`` normalisation (one scale
@@ -247,56 +238,58 @@ class SpatialEncoding(nn.Module):
         D, bn = self.out_dim, self.linear.bn
         B, N = xyz.shape[:2]
         proj, ctr = self.project(feat, ctr_idx)
-        kind, src, src_ctr = self.pose_source(xyz, ctr_idx, nbr_idx, offset_norm)
-        # (synced batch norm takes the unfused path: the fused kernel is exact under two ranks on
-        # its own, but DDP training with it did not reproduce one process; see docs/performance.md)
-        if fused_training(bn, nbr_idx.numel()) and not synced(bn) and not (kind == "offsets" and src.requires_grad):
-            yield encode_train(proj, ctr, nbr_idx, self._weights(kind, src, src_ctr, nbr_idx), bn).flatten(0, 1)
-            return
-        fused = not (torch.is_grad_enabled() or bn.training or _tracing())  # (no out= ops in exports)
+        kind, src, factors = self.pose_source(xyz, ctr_idx, nbr_idx, offset_norm)
         rows, K = _flat_rows(nbr_idx, N), nbr_idx.shape[-1]
-        proj, ctr = proj.reshape(B * N, D), ctr.reshape(-1, 1, D)
+        proj, ctr = proj.reshape(B * N, D), ctr.reshape(-1, D)
         if kind == "table":
-            src, src_ctr = src.reshape(B * N, -1), tuple(f.reshape(-1, 1, D) for f in src_ctr)
+            src, factors = src.reshape(B * N, -1), tuple(f.reshape(-1, 1, D) for f in factors)
         elif kind == "offsets":
             src = src.flatten(0, 1)
+        # (synced batch norm takes the unfused path: the fused kernel is exact under two ranks on
+        # its own, but DDP training with it did not reproduce one process; see docs/performance.md)
+        if fused_training(bn, rows.numel()) and not synced(bn) and not (kind == "offsets" and src.requires_grad):
+            yield encode_train(proj, ctr, rows, self._weights(kind, src, factors, rows), bn)
+            return
+        fused = not (torch.is_grad_enabled() or bn.training or tracing())  # (no out= ops in exports)
         step = block_rows or rows.shape[0]
         for s in range(0, rows.shape[0], step):
             blk = slice(s, s + step)
-            idx = rows[blk].reshape(-1)
-            f = proj.index_select(0, idx).view(-1, K, D) if not proj.requires_grad or not torch.is_grad_enabled() \
-                else gather(proj.unsqueeze(0), idx.unsqueeze(0)).view(-1, K, D)
+            f = gather(proj.unsqueeze(0), rows[blk].reshape(1, -1)).view(-1, K, D)
             if bn.training:
-                f = batch_norm_rows((f + ctr[blk]).reshape(-1, D), bn, relu=True).view(-1, K, D)
+                f = batch_norm_rows((f + ctr[blk, None]).reshape(-1, D), bn, relu=True).view(-1, K, D)
             else:
-                f = f.add_(ctr[blk]).relu_() if fused else (f + ctr[blk]).relu()
-            if kind == "none":
+                f = f.add_(ctr[blk, None]).relu_() if fused else (f + ctr[blk, None]).relu()
+            w = self._block_weights(kind, src, factors, rows, blk, fused)
+            if w is None:
                 yield f
-                continue
-            if kind == "offsets":
-                w = pose(src[blk], D, self.alpha, self.beta)
             else:
-                t = src.index_select(0, idx).view(-1, K, 2 * D)
-                w = pose_difference(t, (src_ctr[0][blk], src_ctr[1][blk]), out=t[..., :D] if fused else None)
-            yield f.add_(w).mul_(w) if fused else (f + w) * w
+                yield f.add_(w).mul_(w) if fused else (f + w) * w
 
-    def _weights(self, kind: str, src: torch.Tensor | None, src_ctr: tuple[torch.Tensor, torch.Tensor] | None,
-                 nbr_idx: torch.Tensor) -> torch.Tensor | None:
-        """All PosE weights ``[B, G, K, D]`` from :meth:`pose_source`, table lookups in blocks."""
+    def _block_weights(self, kind: str, src: torch.Tensor | None, factors: tuple | None, rows: torch.Tensor,
+                       blk: slice, in_place: bool = False, out: torch.Tensor | None = None) -> torch.Tensor | None:
+        """PosE weights ``[m, K, D]`` of the centres ``blk`` of the flattened ``[B * G]`` centres,
+        from :meth:`pose_source`'s (flattened) outputs; ``in_place`` reuses the gathered table rows
+        as the result's buffer, ``out`` writes into a given one."""
         if kind == "none":
             return None
         if kind == "offsets":
-            return pose(src, self.out_dim, self.alpha, self.beta)
-        B, N, D2 = src.shape
-        rows, table = _flat_rows(nbr_idx, N), src.reshape(B * N, D2)
-        a, b = (f.reshape(rows.shape[0], 1, -1) for f in src_ctr)
-        w = src.new_empty(*rows.shape, D2 // 2)
-        step = max(1, _POOL_CHUNK_BYTES // (src.element_size() * rows.shape[1] * D2))
+            return pose(src[blk], self.out_dim, self.alpha, self.beta)
+        t = src.index_select(0, rows[blk].reshape(-1)).view(*rows[blk].shape, -1)
+        if in_place:
+            out = t[..., :self.out_dim]
+        return pose_difference(t, (factors[0][blk], factors[1][blk]), out=out)
+
+    def _weights(self, kind: str, src: torch.Tensor | None, factors: tuple | None,
+                 rows: torch.Tensor) -> torch.Tensor | None:
+        """All PosE weights ``[B * G, K, D]`` (no gradient), in blocks of the flattened centres."""
+        if kind in ("none", "offsets"):
+            return self._block_weights(kind, src, factors, rows, slice(None))
+        w = src.new_empty(*rows.shape, self.out_dim)
+        step = block_rows(src.element_size() * src.shape[-1] * rows.shape[1])
         with torch.no_grad():
             for s in range(0, rows.shape[0], step):
-                t = table.index_select(0, rows[s:s + step].reshape(-1)).view(-1, rows.shape[1], D2)
-                pose_difference(t, (a[s:s + step], b[s:s + step]), out=w[s:s + step])
-        return w.view(*nbr_idx.shape, -1)
+                self._block_weights(kind, src, factors, rows, slice(s, s + step), out=w[s:s + step])
+        return w
 
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor,
                 nbr_idx: torch.Tensor, offset_norm: str = "std") -> torch.Tensor:

@@ -20,6 +20,12 @@ def check_points(xyz: torch.Tensor, name: str = "xyz", dims: int = 3, at_least: 
         raise ValueError(f"{name} holds {bad} point(s) with NaN or infinite coordinates")
 
 
+def tracing() -> bool:
+    """Whether the current call is being traced, exported (TorchScript, ONNX) or compiled: such
+    graphs must record plain torch ops (no ``out=`` buffers, no calls into other libraries)."""
+    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling()
+
+
 def check_count(requested: int, available: int, what: str) -> None:
     """Raise ``ValueError`` when ``requested`` items are asked of ``available`` (or fewer than 1)."""
     if requested < 1:

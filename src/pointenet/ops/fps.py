@@ -7,7 +7,7 @@ import importlib.util
 import numpy as np
 import torch
 
-from ._checks import check_count, check_points
+from ._checks import check_count, check_points, tracing
 
 BACKENDS = ("auto", "torch", "fpsample")
 
@@ -38,8 +38,7 @@ def farthest_point_sample(xyz: torch.Tensor, n_samples: int, start_idx: int = 0,
     if backend not in BACKENDS:
         raise ValueError(f"unknown FPS backend {backend!r}; choose one of {BACKENDS}")
     if backend == "auto":  # (a traced or exported graph must record the torch ops, not constants)
-        tracing = torch.jit.is_tracing() or torch.compiler.is_compiling()
-        backend = "fpsample" if xyz.device.type == "cpu" and _has_fpsample() and not tracing else "torch"
+        backend = "fpsample" if xyz.device.type == "cpu" and _has_fpsample() and not tracing() else "torch"
     if backend == "fpsample":
         return _fps_fpsample(xyz, n_samples, start_idx)
     return _fps_torch(xyz, n_samples, start_idx)

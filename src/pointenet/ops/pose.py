@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from ._checks import tracing
+
 
 def _frequencies(out_dim: int, D: int) -> int:
     if out_dim % (2 * D) != 0:
@@ -33,7 +35,7 @@ def pose(x: torch.Tensor, out_dim: int, alpha: float = 1000.0, beta: float = 100
     """
     F = _frequencies(out_dim, x.shape[-1])
     angle = x.unsqueeze(-1) * _inv_freq(F, alpha, beta, x.device, x.dtype)  # [..., D, F]
-    if (torch.is_grad_enabled() and x.requires_grad) or torch.jit.is_tracing():
+    if (torch.is_grad_enabled() and x.requires_grad) or tracing():
         return torch.cat([angle.sin(), angle.cos()], -1).flatten(-2)
     out = x.new_empty(*x.shape, 2 * F)
     torch.sin(angle, out=out[..., :F])
