@@ -14,7 +14,14 @@ import torch.distributed as dist
 from conftest import TINY
 
 # Same seed, same global batch (16), no dropout (its masks are drawn per rank), synced batch norm.
-JOB = [*TINY, "train.epochs=3", "model.dropout=0", "train.sync_bn=true", "train.device=cpu"]
+# One epoch of 4 steps: the two runs differ by float rounding (sums over each rank's rows, then over
+# ranks), and rounding-level differences flip near-tied max-pooling arg-maxes now and then, after
+# which the trajectories drift apart (AdamW also turns the rounding noise of the zero-gradient
+# biases before batch norm into full-size steps). Seen with either eq.-4 path: 0.2 % apart in
+# training loss by the third epoch of 6 steps with SGD. Over these 4 steps the losses agree to
+# 1e-8; exactness itself is checked step-wise in test_ddp_step_gradients_equal_one_process.
+JOB = [*TINY, "data.train_size=64", "train.epochs=1", "model.dropout=0", "train.sync_bn=true",
+       "train.device=cpu"]
 
 
 def _free_port() -> int:
@@ -70,6 +77,45 @@ def _sync_bn_worker(rank, world, port, x, out):
     torch.save({"y": y.detach(), "dx": xs.grad, "grads": grads, "running": layer.bn.running_var.clone()},
                out / f"rank{rank}.pt")
     dist.destroy_process_group()
+
+
+def _ddp_step_worker(rank, world, port, x, target, out):
+    from pointenet.nn.layers import sync_batchnorm
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    model = sync_batchnorm(_float64_model())
+    n = x.shape[0] // world
+    rows = slice(rank * n, (rank + 1) * n)
+    net = torch.nn.parallel.DistributedDataParallel(model)
+    torch.nn.functional.cross_entropy(net(x[rows]), target[rows]).backward()
+    torch.save([p.grad for p in model.parameters()], out / f"grads{rank}.pt")
+    dist.destroy_process_group()
+
+
+def _float64_model():
+    from pointenet.models import create_model
+
+    torch.manual_seed(0)
+    return create_model("pointenet-cls", num_classes=5, num_points=128, embed_dim=12, k=8, reducers=(2, 2, 2),
+                        dim_expansion=(2, 2, 1), blocks=(1, 1, 1), surface_neighbours=(8, 4, None),
+                        head_dims=(32,), dropout=0.0).double().train()
+
+
+def test_ddp_step_gradients_equal_one_process(tmp_path):
+    """One training step under DDP on two gloo ranks (synced batch norm, the fused training
+    kernels) gives the gradients of one process on the whole batch, in float64."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(8, 128, 3, generator=g, dtype=torch.float64)
+    target = torch.randint(0, 5, (8,), generator=g)
+    torch.multiprocessing.spawn(_ddp_step_worker, args=(2, _free_port(), x, target, tmp_path), nprocs=2)
+    model = _float64_model()
+    torch.nn.functional.cross_entropy(model(x), target).backward()
+    want = [p.grad for p in model.parameters()]
+    scale = max(w.abs().max() for w in want)
+    for r in range(2):
+        for got, w in zip(torch.load(tmp_path / f"grads{r}.pt"), want):
+            assert (got - w).abs().max() <= 1e-9 * scale
 
 
 def test_sync_batchnorm_equals_full_batch(tmp_path):

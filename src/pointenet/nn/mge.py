@@ -245,9 +245,7 @@ class SpatialEncoding(nn.Module):
             src, factors = src.reshape(B * N, -1), tuple(f.reshape(-1, 1, D) for f in factors)
         elif kind == "offsets":
             src = src.flatten(0, 1)
-        # (synced batch norm takes the unfused path: the fused kernel is exact under two ranks on
-        # its own, but DDP training with it did not reproduce one process; see docs/performance.md)
-        if fused_training(bn, rows.numel()) and not synced(bn) and not (kind == "offsets" and src.requires_grad):
+        if fused_training(bn, rows.numel()) and not (kind == "offsets" and src.requires_grad):
             yield encode_train(proj, ctr, rows, self._weights(kind, src, factors, rows), bn)
             return
         fused = not (torch.is_grad_enabled() or bn.training or tracing())  # (no out= ops in exports)
