@@ -73,6 +73,35 @@ class FeaturePropagation(nn.Module):
         return self.refine(self.fuse(torch.cat([skip, up], -1)))
 
 
+class Decoder(nn.ModuleList):
+    """Feature-propagation decoder over MGE levels: one :class:`FeaturePropagation` per stage, from
+    the coarsest level back to the input points.
+
+    Args: enc_dims: the encoder's level widths (``MGE.dims``, finest first); decoder_dims,
+    decoder_blocks: output width and residual blocks of each step (coarsest first).
+    """
+
+    def __init__(self, enc_dims: list[int], decoder_dims: tuple[int, ...], decoder_blocks: tuple[int, ...]):
+        enc = enc_dims[::-1]  # deepest first
+        if len(decoder_dims) != len(enc) - 1 or len(decoder_blocks) != len(decoder_dims):
+            raise ValueError(f"decoder_dims and decoder_blocks need {len(enc) - 1} entries (one per stage), "
+                             f"got {len(decoder_dims)} and {len(decoder_blocks)}")
+        dec = [enc[0], *decoder_dims]
+        super().__init__(FeaturePropagation(dec[i] + enc[i + 1], dec[i + 1], decoder_blocks[i])
+                         for i in range(len(decoder_dims)))
+        self.out_dim = dec[-1]
+
+    def forward(self, levels: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """``levels`` as returned by :class:`~pointenet.nn.MGE` (finest first) -> features of the
+        finest level's points ``[B, N_0, out_dim]``."""
+        levels = levels[::-1]
+        x = levels[0][1]
+        for i, fp in enumerate(self):
+            (xyz, skip), (src_xyz, _) = levels[i + 1], levels[i]
+            x = fp(xyz, skip, src_xyz, x)
+        return x
+
+
 @register_model("pointenet-partseg")
 class PointeNetPartSeg(nn.Module):
     """PointeNet part segmenter: MGE encoder, feature-propagation decoder, global context and a
@@ -96,17 +125,13 @@ class PointeNetPartSeg(nn.Module):
         self.encoder = _encoder(self.input_features, embed_dim, k, list(reducers), list(dim_expansion),
                                 list(blocks), list(surface_neighbours), **stage_kwargs)
         enc = self.encoder.dims[::-1]  # deepest first
-        if len(decoder_dims) != len(enc) - 1 or len(decoder_blocks) != len(decoder_dims):
-            raise ValueError(f"decoder_dims and decoder_blocks need {len(enc) - 1} entries")
-        dec = [enc[0], *decoder_dims]
-        self.decoder = nn.ModuleList(FeaturePropagation(dec[i] + enc[i + 1], dec[i + 1], decoder_blocks[i])
-                                     for i in range(len(decoder_dims)))
+        self.decoder = Decoder(self.encoder.dims, decoder_dims, decoder_blocks)
         self.global_maps = nn.ModuleList(LinearBN(d, global_dim, bias=True) for d in enc)
         self.global_fuse = LinearBN(global_dim * len(enc), global_dim, bias=True)
         self.category_map = nn.Sequential(LinearBN(num_categories, category_dim, bias=True),
                                           LinearBN(category_dim, category_dim, bias=True))
         # As released: BN then dropout with no activation between the two head linears.
-        self.head = nn.Sequential(LinearBN(global_dim + category_dim + dec[-1], head_dim, bias=True, act=False),
+        self.head = nn.Sequential(LinearBN(global_dim + category_dim + self.decoder.out_dim, head_dim, bias=True, act=False),
                                   nn.Dropout(dropout), nn.Linear(head_dim, num_parts))
 
     def _one_hot(self, category: torch.Tensor, batch: int) -> torch.Tensor:
@@ -127,11 +152,9 @@ class PointeNetPartSeg(nn.Module):
 
     def forward(self, points: torch.Tensor, category: torch.Tensor) -> torch.Tensor:
         check_input(points, self.min_points())
-        levels = self.encoder(points[..., :3], input_features(points, self.input_features))[::-1]
-        x = levels[0][1]
-        for i, fp in enumerate(self.decoder):
-            (xyz, skip), (src_xyz, _) = levels[i + 1], levels[i]
-            x = fp(xyz, skip, src_xyz, x)
+        levels = self.encoder(points[..., :3], input_features(points, self.input_features))
+        x = self.decoder(levels)
+        levels = levels[::-1]
         pooled = [m(f).amax(1) for m, (_, f) in zip(self.global_maps, levels)]
         context = self.global_fuse(torch.cat(pooled, -1))
         token = self.category_map(self._one_hot(category, points.shape[0]))

@@ -20,7 +20,7 @@ from torch import nn
 from ..nn import MGE
 from ..nn.dse import DSE, dse_loss
 from ..ops._checks import check_points
-from .pointenet import FeaturePropagation
+from .pointenet import Decoder
 from .registry import register_model
 
 #: Keyword arguments of :class:`SceneMGE` and :class:`~pointenet.nn.dse.DSE` per size. Encoder
@@ -49,8 +49,8 @@ class SceneMGE(nn.Module):
     """Scene-level Multivariate Geometric Encoding: per-point geometric features of a LiDAR frame.
 
     Encoder: :class:`~pointenet.nn.MGE` (raw-point embedding, then FPS -> kNN -> MLGA stages with
-    the spatial, normal and curvature branches). Decoder: one
-    :class:`~pointenet.models.pointenet.FeaturePropagation` per stage, from the coarsest level back
+    the spatial, normal and curvature branches). Decoder: :class:`~pointenet.models.pointenet.Decoder`,
+    one :class:`~pointenet.models.pointenet.FeaturePropagation` per stage, from the coarsest level back
     to the input points (3-NN inverse-distance interpolation, concatenation with the encoder's
     skip features, linear + BN + ReLU, ``decoder_blocks`` residual blocks).
 
@@ -79,14 +79,8 @@ class SceneMGE(nn.Module):
         if bad:
             raise ValueError(f"stage widths {bad} (embed_dim x dim_expansion) must be multiples of 6 for the "
                              f"PosE of xyz offsets; e.g. embed_dim 12, 18, 24 or 30 with expansion 2")
-        enc = self.encoder.dims[::-1]  # deepest first
-        if len(decoder_dims) != len(enc) - 1 or len(decoder_blocks) != len(decoder_dims):
-            raise ValueError(f"decoder_dims and decoder_blocks need {len(enc) - 1} entries (one per stage), "
-                             f"got {len(decoder_dims)} and {len(decoder_blocks)}")
-        dec = [enc[0], *decoder_dims]
-        self.decoder = nn.ModuleList(FeaturePropagation(dec[i] + enc[i + 1], dec[i + 1], decoder_blocks[i])
-                                     for i in range(len(decoder_dims)))
-        self.out_channels = dec[-1]
+        self.decoder = Decoder(self.encoder.dims, decoder_dims, decoder_blocks)
+        self.out_channels = self.decoder.out_dim
 
     def min_points(self) -> int:
         """Fewest points per frame the encoder can group."""
@@ -108,12 +102,7 @@ class SceneMGE(nn.Module):
 
     def decode(self, levels: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
         """Feature propagation from the coarsest level to level 0: ``[B, N_0, out_channels]``."""
-        levels = levels[::-1]
-        x = levels[0][1]
-        for i, fp in enumerate(self.decoder):
-            (xyz, skip), (src_xyz, _) = levels[i + 1], levels[i]
-            x = fp(xyz, skip, src_xyz, x)
-        return x
+        return self.decoder(levels)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         return self.decode(self.encode(points))
