@@ -163,3 +163,21 @@ def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weight
     assert torch.autograd.gradcheck(
         lambda p, c: _SpatialEncodingTrain.apply(p.reshape(-1, D), c.reshape(-1, D), rows, flat_w,
                                                  bn.weight, bn.bias, 1e-5, False)[0], (proj, ctr))
+
+
+@pytest.mark.parametrize("shifted", [False, True])
+def test_residual_accumulate_in_place_equals_block(shifted):
+    """``accumulate_`` (bias moved into the input, outer product accumulated in place) against
+    the block's own composition ``branch(x) + x`` in float64."""
+    torch.manual_seed(0)
+    block = layers.ResidualBlock(12, 6).double()
+    with torch.no_grad():
+        block(torch.randn(64, 12, dtype=torch.float64) * 3 + 1)  # non-trivial running statistics
+    block.eval()
+    x = torch.randn(50, 12, dtype=torch.float64)
+    with torch.no_grad():
+        want = block.branch(x) + x
+        buf = x + block.outer_bias() if shifted else x.clone()
+        got = block.accumulate_(buf, shifted=shifted)
+    assert got.data_ptr() == buf.data_ptr()
+    assert torch.allclose(got, want, rtol=0, atol=1e-12)

@@ -63,6 +63,30 @@ def test_knn_matches_full_sort(max_block):
     assert torch.allclose(d2, ref_d[..., :9], atol=1e-6)
 
 
+@pytest.mark.parametrize("n,k,groups", [(1000, 10, 7), (1024, 40, 4), (515, 8, 5), (300, 9, None)])
+def test_smallest_by_groups_matches_topk(n, k, groups):
+    from pointenet.ops.knn import smallest
+
+    g = torch.Generator().manual_seed(n)
+    d = torch.rand(3, 50, n, generator=g)
+    d[0, 0, :] = d[0, 0, :1]  # a row of ties: any k columns are right, the values must agree
+    v, cols = smallest(d, k, groups)
+    ref_v, ref_cols = d.topk(k, -1, largest=False, sorted=True)
+    assert torch.equal(v, ref_v)
+    assert torch.equal(d.gather(-1, cols), v)  # the columns hold those values
+    assert torch.equal(cols[1:].sort(-1).values, ref_cols[1:].sort(-1).values)
+    assert (cols.sort(-1).values.diff(dim=-1) > 0).all()  # k distinct columns
+
+
+def test_knn_pruned_equals_brute_force_on_large_rows():
+    g = torch.Generator().manual_seed(5)
+    q, r = torch.rand(2, 64, 3, generator=g), torch.rand(2, 2048, 3, generator=g)
+    d2, idx = knn(q, r, 16)
+    ref_d, ref_i = ((q.unsqueeze(2) - r.unsqueeze(1)) ** 2).sum(-1).sort(-1)
+    assert torch.equal(idx, ref_i[..., :16])
+    assert torch.allclose(d2, ref_d[..., :16], atol=1e-6)
+
+
 def test_knn_chunks_bound_the_block(monkeypatch):
     import importlib
 

@@ -245,6 +245,30 @@ class ResidualBlock(nn.Module):
         """The block without its residual sum and final ReLU: ``BN(W2 relu(BN(W1 x)))``."""
         return self.outer(self.inner(x))
 
+    def outer_bias(self) -> torch.Tensor:
+        """The outer layer's folded bias ``b2`` (eval mode), which :meth:`accumulate_` expects
+        added to its input when ``shifted``."""
+        return folded(self.outer.linear, self.outer.bn)[1]
+
+    def accumulate_(self, x: torch.Tensor, shifted: bool = False) -> torch.Tensor:
+        """``branch(x) + x`` (the block before its final ReLU) written over ``x [M, dim]``: eval
+        mode without gradients only.
+
+        The sum costs no pass of its own: with ``x + b2`` in the buffer (``shifted``: the caller
+        wrote it so; otherwise added here), the inner layer takes the bias ``b1 - W1 b2`` and the
+        outer product accumulates into the buffer in place (``addmm_``: no bias copy, no add).
+        """
+        w1, b1 = folded(self.inner.linear, self.inner.bn)
+        w2, b2 = folded(self.outer.linear, self.outer.bn)
+        cache = getattr(self, "_pointenet_shifted", None)
+        if cache is None or cache[0] is not b1 or cache[1] is not w1 or cache[2] is not b2:
+            cache = (b1, w1, b2, torch.addmv(b1, w1, b2, alpha=-1))
+            self._pointenet_shifted = cache
+        if not shifted:
+            x.add_(b2)
+        h = torch.addmm(cache[3], x, w1.T)
+        return x.addmm_(h.relu_() if self.inner.act else h, w2.T)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.branch(x)
         return y.add_(x).relu_() if not torch.is_grad_enabled() else (y + x).relu_()

@@ -227,13 +227,15 @@ class SpatialEncoding(nn.Module):
         return "table", table, pose_factors(gather(table, ctr_idx).unsqueeze(-2))
 
     def encode(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor, nbr_idx: torch.Tensor,
-               offset_norm: str = "std", block_rows: int | None = None) -> Iterator[torch.Tensor]:
+               offset_norm: str = "std", block_rows: int | None = None,
+               shift: torch.Tensor | None = None) -> Iterator[torch.Tensor]:
         """Eq. 4 for every neighbourhood, in blocks of ``block_rows`` consecutive centres of the
         flattened ``[B * G]`` centres (all at once by default): xyz ``[B, N, 3]``, feat
         ``[B, N, C]`` -> ``[m, K, D]`` blocks of the ``[B * G, K, D]`` encodings, in order.
 
         A block's centres belong to one or two clouds, so its gathers read a cloud's rows, which
-        stay in cache. Without gradients every step after the gathers works in place.
+        stay in cache. Without gradients every step after the gathers works in place, and
+        ``shift [D]`` (eval only) is added in the same pass as the PosE weighting.
         """
         D, bn = self.out_dim, self.linear.bn
         B, N = xyz.shape[:2]
@@ -259,9 +261,12 @@ class SpatialEncoding(nn.Module):
                 f = f.add_(ctr[blk, None]).relu_() if fused else (f + ctr[blk, None]).relu()
             w = self._block_weights(kind, src, factors, rows, blk, fused)
             if w is None:
-                yield f
+                f = f if shift is None else f.add_(shift)
+            elif fused:
+                f = f.add_(w).mul_(w) if shift is None else torch.addcmul(shift, f.add_(w), w, out=f)
             else:
-                yield f.add_(w).mul_(w) if fused else (f + w) * w
+                f = (f + w) * w if shift is None else torch.addcmul(shift, f + w, w)
+            yield f
 
     def _block_weights(self, kind: str, src: torch.Tensor | None, factors: tuple | None, rows: torch.Tensor,
                        blk: slice, in_place: bool = False, out: torch.Tensor | None = None) -> torch.Tensor | None:
@@ -388,13 +393,28 @@ class MLGA(nn.Module):
         last = self.blocks[-1]
         return residual_max_mean_pool(last.branch(f), f)
 
+    def _pool_(self, f: torch.Tensor) -> torch.Tensor:
+        """:meth:`_pool` in eval mode without gradients, overwriting ``f [m, K, D]``, which holds
+        the encodings plus the first block's outer bias (:meth:`ResidualBlock.accumulate_`)."""
+        x = f.view(-1, f.shape[-1])
+        for i, block in enumerate(self.blocks):
+            x = block.accumulate_(x, shifted=i == 0).relu_()
+        return max_mean_pool(f)
+
+    def _in_place(self) -> bool:
+        """Whether the residual blocks run in place on the encodings (eval, no gradients, no export)."""
+        return len(self.blocks) > 0 and not (self.training or torch.is_grad_enabled() or tracing())
+
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor,
                 nbr_idx: torch.Tensor) -> torch.Tensor:
         """Args: xyz ``[B, N, 3]``, feat ``[B, N, C]``, ctr_idx ``[B, G]``, nbr_idx ``[B, G, K]``
         (nearest first). Returns ``[B, G, out_dim]``."""
+        in_place = self._in_place()
         encodings = self.spatial.encode(xyz, feat, ctr_idx, nbr_idx, self.cfg.offset_norm,
-                                        self._block_rows(nbr_idx.shape[-1]))
-        f = torch.cat([self._pool(e) for e in encodings], 0).view(*ctr_idx.shape, -1)
+                                        self._block_rows(nbr_idx.shape[-1]),
+                                        self.blocks[0].outer_bias() if in_place else None)
+        pool = self._pool_ if in_place else self._pool
+        f = torch.cat([pool(e) for e in encodings], 0).view(*ctr_idx.shape, -1)
         if not self.surface:
             return f
         normal, curvature = normal_curvature(gather(xyz, nbr_idx[:, :, : self.cfg.surface_neighbours]))

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ._checks import check_count, check_points
 
 #: Upper bound on the number of distance-matrix entries held at once (64 Mi floats = 256 MiB).
 DEFAULT_BLOCK = 1 << 26
+#: Distance entries per block in the usual case: about 2 MiB of float32, so that the distances are
+#: written and selected from in cache rather than from main memory.
+CACHE_BLOCK = 1 << 19
 
 
 def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -24,12 +29,49 @@ def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (d + (b * b).sum(-1).unsqueeze(1)).clamp_min_(0.0)
 
 
+def group_size(n: int, k: int) -> int:
+    """Columns per group for :func:`smallest` on rows of ``n`` entries (1: no pruning). Grouping
+    pays when the groups' minima and the ``k`` groups' members are both far fewer than ``n``."""
+    return round(0.8 * math.sqrt(n / k)) if n >= 12 * k else 1
+
+
+def smallest(d: torch.Tensor, k: int, groups: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` smallest entries of each row of ``d [..., N]``, ascending, and their columns.
+
+    Exact, with fewer comparisons than ``topk`` over whole rows: the columns are split into ``S``
+    interleaved groups of ``L`` (column ``j`` in group ``j mod S``). Each of the ``k`` smallest
+    entries lies in a group whose minimum is at most the ``k``-th smallest value, and at most ``k``
+    groups have such a minimum, so the ``k`` groups with the smallest minima hold the answer
+    (with ties at the ``k``-th value, an equally near set). ``topk`` then runs over ``S`` minima
+    and ``k L`` candidates instead of ``N`` entries. ``groups`` = ``L`` (default :func:`group_size`).
+
+    Returns ``(values, columns)``, both ``[..., k]``.
+    """
+    N = d.shape[-1]
+    L = group_size(N, k) if groups is None else groups
+    S = N // L
+    if L <= 1 or S < k:
+        return d.topk(k, -1, largest=False, sorted=True)
+    minima = d[..., :S]
+    for i in range(1, L):
+        minima = torch.minimum(minima, d[..., i * S:(i + 1) * S])
+    near = minima.topk(k, -1, largest=False, sorted=False)[1]                    # [..., k] groups
+    members = torch.arange(0, L * S, S, device=d.device)
+    cols = (near.unsqueeze(-1) + members).flatten(-2)                            # [..., k L]
+    if L * S < N:  # the last N - L S columns are in no group: always candidates
+        rest = torch.arange(L * S, N, device=d.device).expand(*cols.shape[:-1], -1)
+        cols = torch.cat([cols, rest], -1)
+    values, pick = d.gather(-1, cols).topk(k, -1, largest=False, sorted=True)
+    return values, cols.gather(-1, pick)
+
+
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int,
         max_block: int = DEFAULT_BLOCK) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``k`` points of ``ref`` nearest to each point of ``query``, nearest first.
 
-    The queries are processed in chunks so that at most ``max_block`` distances are held at once
-    (a 16,384 x 16,384 search with batch 1 fits in one 256 MiB block, larger ones are split).
+    The queries are processed in chunks of about :data:`CACHE_BLOCK` distances (at least one query
+    per cloud, and never more than ``max_block`` distances at once), each selected by
+    :func:`smallest`.
 
     Args:
         query: ``[B, M, 3]`` float query points.
@@ -39,7 +81,8 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int,
 
     Returns:
         ``(dist2, idx)``: ``[B, M, k]`` squared distances (ascending) and ``[B, M, k]`` int64
-        indices into ``N``. Exact ties may come in either order.
+        indices into ``N``. Exact ties may come in either order; with a tie at the ``k``-th
+        distance, either of the tied points may be the one returned.
     """
     check_points(query, "query")
     check_points(ref, "ref")
@@ -49,11 +92,10 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int,
     N = ref.shape[1]
     check_count(k, N, "knn k")
     query, ref = query.detach(), ref.detach()
-    chunk = max(1, max_block // max(1, B * N))
+    chunk = max(1, min(max_block, max(CACHE_BLOCK, B * N)) // max(1, B * N))
     dists, idxs = [], []
     for start in range(0, M, chunk):
-        d2 = square_distance(query[:, start:start + chunk], ref)
-        d, i = d2.topk(k, dim=-1, largest=False, sorted=True)
+        d, i = smallest(square_distance(query[:, start:start + chunk], ref), k)
         dists.append(d)
         idxs.append(i)
     if len(dists) == 1:
