@@ -181,3 +181,30 @@ def test_residual_accumulate_in_place_equals_block(shifted):
         got = block.accumulate_(buf, shifted=shifted)
     assert got.data_ptr() == buf.data_ptr()
     assert torch.allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_residual_pool_train_matches_autograd_composition(monkeypatch):
+    """The fused last residual block + pooling (training mode) against autograd through the
+    block and ``max_mean_pool``, float64: output, input and parameter gradients, running stats."""
+    from pointenet.nn.mge import max_mean_pool, residual_pool_train
+
+    monkeypatch.setattr(layers, "_CHUNK_BYTES", 2048)  # many blocks in every sweep
+    torch.manual_seed(3)
+    fused = layers.ResidualBlock(8, 4).double().train()
+    plain = layers.ResidualBlock(8, 4).double().train()
+    plain.load_state_dict(fused.state_dict())
+    x = (torch.randn(30, 5, 8, dtype=torch.float64) * 2 + 0.5).requires_grad_()
+    x2 = x.detach().clone().requires_grad_()
+    up = torch.randn(30, 8, dtype=torch.float64)
+    a = residual_pool_train(fused, x)
+    monkeypatch.setattr(layers, "fused_training", lambda bn, rows: False)  # plain nn.BatchNorm1d
+    y = plain.branch(x2.reshape(-1, 8)).reshape(30, 5, 8)
+    b = max_mean_pool((y + x2).relu())
+    assert torch.allclose(a, b, rtol=0, atol=1e-12)
+    (a * up).sum().backward()
+    (b * up).sum().backward()
+    assert torch.allclose(x.grad, x2.grad, rtol=0, atol=1e-10)
+    for (name, p), q in zip(fused.named_parameters(), plain.parameters()):
+        assert torch.allclose(p.grad, q.grad, rtol=0, atol=1e-10), name
+    for p, q in zip(fused.buffers(), plain.buffers()):
+        assert torch.allclose(p.double(), q.double(), rtol=0, atol=1e-12)

@@ -28,10 +28,13 @@ def _row_chunks(x: torch.Tensor) -> range:
     return range(0, x.shape[0], max(256, block_rows(x.element_size() * x.shape[1])))
 
 
-def relu_grad(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+def relu_grad(grad: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """``grad`` where ``x > 0``, else 0: the backward of ReLU at ``x`` (or at its output), in one
-    kernel (a boolean mask times ``grad`` costs a comparison, a dtype copy and a product)."""
-    return torch.ops.aten.threshold_backward(grad, x, 0)
+    kernel (a boolean mask times ``grad`` costs a comparison, a dtype copy and a product);
+    written into ``out`` if given."""
+    if out is None:
+        return torch.ops.aten.threshold_backward(grad, x, 0)
+    return torch.ops.aten.threshold_backward.grad_input(grad, x, 0, grad_input=out)
 
 
 def _block_stats(blocks: Iterable[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, int]:
@@ -83,6 +86,43 @@ def _backward_coefficients(gsum, gx, mean, invstd, weight, M, sync):
     return dweight, dbias, a, b, c
 
 
+def bn_train_forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float, relu: bool,
+                     sync: bool):
+    """Batch norm of ``x [M, C]`` with batch statistics (then ReLU if ``relu``), block by block in
+    cache: ``(y [M, C], mean, var, invstd, M)``."""
+    chunks = _row_chunks(x)
+    total, sumsq, M = _block_stats(x[s:s + chunks.step] for s in chunks)
+    mean, var, invstd, M = _batch_stats(total, sumsq, M, eps, sync)
+    scale = weight * invstd
+    shift = bias - mean * scale
+    y = torch.empty_like(x)
+    for s in chunks:
+        out = torch.addcmul(shift, x[s:s + chunks.step], scale, out=y[s:s + chunks.step])
+        if relu:
+            out.relu_()
+    return y, mean, var, invstd, M
+
+
+def bn_train_backward(grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor, mean: torch.Tensor,
+                      invstd: torch.Tensor, weight: torch.Tensor, M: float, relu: bool, sync: bool,
+                      out: torch.Tensor | None = None):
+    """Backward of :func:`bn_train_forward` (``y`` its output, for the ReLU mask), two passes
+    block by block in cache: ``(dx [M, C], dweight, dbias)``; ``out`` may be ``grad`` itself."""
+    chunks = _row_chunks(x)
+    dx = torch.empty_like(x) if out is None else out
+    gsum, gx = torch.zeros_like(mean), torch.zeros_like(mean)
+    for s in chunks:  # the masked gradient goes to dx's rows first, then is overwritten there
+        blk = slice(s, s + chunks.step)
+        g = relu_grad(grad[blk], y[blk], out=dx[blk]) if relu else grad[blk]
+        gsum += g.sum(0)
+        gx += (g * x[blk]).sum(0)
+    dweight, dbias, a, b, c = _backward_coefficients(gsum, gx, mean, invstd, weight, M, sync)
+    for s in chunks:
+        blk = slice(s, s + chunks.step)
+        torch.addcmul(c, dx[blk] if relu else grad[blk], a, out=dx[blk]).addcmul_(x[blk], b)
+    return dx, dweight, dbias
+
+
 class _TrainBatchNormAct(torch.autograd.Function):
     """Batch norm over the rows of ``x [M, C]`` with batch statistics, optionally followed by ReLU.
 
@@ -94,16 +134,7 @@ class _TrainBatchNormAct(torch.autograd.Function):
     @staticmethod
     @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
     def forward(ctx, x, weight, bias, eps, relu, sync):
-        chunks = _row_chunks(x)
-        total, sumsq, M = _block_stats(x[s:s + chunks.step] for s in chunks)
-        mean, var, invstd, M = _batch_stats(total, sumsq, M, eps, sync)
-        scale = weight * invstd
-        shift = bias - mean * scale
-        y = torch.empty_like(x)
-        for s in chunks:
-            out = torch.addcmul(shift, x[s:s + chunks.step], scale, out=y[s:s + chunks.step])
-            if relu:
-                out.relu_()
+        y, mean, var, invstd, M = bn_train_forward(x, weight, bias, eps, relu, sync)
         ctx.save_for_backward(x, y, mean, invstd, weight)
         ctx.relu, ctx.sync, ctx.M = relu, sync, M
         return y, mean, var, M
@@ -112,21 +143,7 @@ class _TrainBatchNormAct(torch.autograd.Function):
     @torch.amp.custom_bwd(device_type="cuda")
     def backward(ctx, grad, _grad_mean, _grad_var, _grad_m=None):
         x, y, mean, invstd, weight = ctx.saved_tensors
-        chunks = _row_chunks(x)
-
-        def masked(blk):  # the ReLU mask, applied block by block in cache
-            return relu_grad(grad[blk], y[blk]) if ctx.relu else grad[blk]
-        gsum, gx = torch.zeros_like(mean), torch.zeros_like(mean)
-        for s in chunks:
-            blk = slice(s, s + chunks.step)
-            g = masked(blk)
-            gsum += g.sum(0)
-            gx += (g * x[blk]).sum(0)
-        dweight, dbias, a, b, c = _backward_coefficients(gsum, gx, mean, invstd, weight, ctx.M, ctx.sync)
-        dx = torch.empty_like(x)
-        for s in chunks:
-            blk = slice(s, s + chunks.step)
-            torch.addcmul(c, masked(blk), a, out=dx[blk]).addcmul_(x[blk], b)
+        dx, dweight, dbias = bn_train_backward(grad, x, y, mean, invstd, weight, ctx.M, ctx.relu, ctx.sync)
         return dx, dweight, dbias, None, None, None
 
 

@@ -12,7 +12,8 @@ from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, p
                    pose_table)
 from ..ops._checks import tracing
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats,
-                     batch_norm_rows, block_rows, folded, fused_training, relu_grad, synced, update_running_stats)
+                     batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, folded, fused_training,
+                     relu_grad, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -62,6 +63,83 @@ class _ResidualReluPool(torch.autograd.Function):
             buf = (g / K).expand(-1, K, -1).contiguous().scatter_add_(1, arg[blk].unsqueeze(1), g)
             dy[blk] = relu_grad(buf, y[blk] + x[blk])
         return dy, dy
+
+
+class _ResidualPoolTrain(torch.autograd.Function):
+    """Training path of a stage's last residual block and its pooling in one function:
+    ``max_mean_pool(relu(BN2(W2 relu(BN1(W1 x + b1)) + b2) + x))`` over ``K``, batch statistics.
+
+    The outer batch norm's output and the residual sum are never stored: they are recomputed
+    block by block in cache, in forward (pooling) and backward (where the ReLU mask, the pooled
+    gradient and the batch-norm coefficients meet). The input gradient is the residual's
+    gradient with the inner product's ``dh1 W1`` accumulated into it in place (no sum of two
+    gradient tensors).
+
+    Shapes: x ``[R, K, D]``, w1 ``[H, D]``, w2 ``[D, H]`` -> ``[R, D]``.
+    """
+
+    @staticmethod
+    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
+    def forward(ctx, x, w1, b1, g1, beta1, w2, b2, g2, beta2, eps, sync):
+        R, K, D = x.shape
+        h1 = nn.functional.linear(x.view(-1, D), w1, b1)
+        y1, mean1, var1, inv1, M = bn_train_forward(h1, g1, beta1, eps[0], True, sync[0])
+        h2 = nn.functional.linear(y1, w2, b2).view(R, K, D)
+        step = block_rows(h2.element_size() * K * D)
+        blocks = [slice(s, s + step) for s in range(0, R, step)]
+        total, sumsq, M2 = _block_stats(h2[b].view(-1, D) for b in blocks)
+        mean2, var2, inv2, M2 = _batch_stats(total, sumsq, M2, eps[1], sync[1])
+        scale2 = g2 * inv2
+        shift2 = beta2 - mean2 * scale2
+        out, arg = x.new_empty(R, D), torch.empty(R, D, dtype=torch.long, device=x.device)
+        for b in blocks:
+            z = torch.addcmul(shift2, h2[b], scale2).add_(x[b]).relu_()
+            peak = torch.max(z, 1, out=(out[b], arg[b]))[0]
+            peak += z.mean(1)
+        ctx.save_for_backward(x, w1, h1, y1, mean1, inv1, g1, w2, h2, arg, mean2, inv2, g2, scale2, shift2)
+        ctx.blocks, ctx.M, ctx.sync, ctx.bias = blocks, (M, M2), sync, (b1 is not None, b2 is not None)
+        ctx.mark_non_differentiable(mean1, var1, mean2, var2)
+        return out, mean1, var1, M, mean2, var2, M2
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type="cuda")
+    def backward(ctx, grad, *_unused):
+        x, w1, h1, y1, mean1, inv1, g1, w2, h2, arg, mean2, inv2, g2, scale2, shift2 = ctx.saved_tensors
+        R, K, D = x.shape
+
+        dx, dh2 = torch.empty_like(x), torch.empty_like(h2)
+        gsum, gx = torch.zeros_like(mean2), torch.zeros_like(mean2)
+        for b in ctx.blocks:  # d loss / d (BN2 output + x), the residual's gradient, into dx
+            gb = grad[b].unsqueeze(1)
+            buf = (gb / K).expand(-1, K, -1).contiguous().scatter_add_(1, arg[b].unsqueeze(1), gb)
+            g = relu_grad(buf, torch.addcmul(shift2, h2[b], scale2).add_(x[b]), out=dx[b])
+            gsum += g.sum((0, 1))
+            gx += (g * h2[b]).sum((0, 1))
+        dg2, dbeta2, a, bb, c = _backward_coefficients(gsum, gx, mean2, inv2, g2, ctx.M[1], ctx.sync[1])
+        for b in ctx.blocks:
+            torch.addcmul(c, dx[b], a, out=dh2[b]).addcmul_(h2[b], bb)
+        dh2 = dh2.view(-1, D)
+        dw2 = dh2.T @ y1
+        dh1 = dh2 @ w2
+        dh1, dg1, dbeta1 = bn_train_backward(dh1, h1, y1, mean1, inv1, g1, ctx.M[0], True, ctx.sync[0], out=dh1)
+        dw1 = dh1.T @ x.view(-1, D)
+        dx.view(-1, D).addmm_(dh1, w1)
+        # a bias followed by batch norm with batch statistics has zero gradient (the statistics
+        # absorb it): exact zeros rather than sums of rounding noise
+        db1, db2 = (torch.zeros_like(m) if has else None for m, has in zip((mean1, mean2), ctx.bias))
+        return dx, dw1, db1, dg1, dbeta1, dw2, db2, dg2, dbeta2, None, None
+
+
+def residual_pool_train(block: ResidualBlock, x: torch.Tensor) -> torch.Tensor:
+    """``max_mean_pool(block(x))`` over ``K`` in training mode by :class:`_ResidualPoolTrain`.
+    Shapes: ``[R, K, D] -> [R, D]``."""
+    (l1, bn1), (l2, bn2) = (block.inner.linear, block.inner.bn), (block.outer.linear, block.outer.bn)
+    out, mean1, var1, M1, mean2, var2, M2 = _ResidualPoolTrain.apply(
+        x, l1.weight, l1.bias, bn1.weight, bn1.bias, l2.weight, l2.bias, bn2.weight, bn2.bias,
+        (bn1.eps, bn2.eps), (synced(bn1), synced(bn2)))
+    update_running_stats(bn1, mean1, var1, M1)
+    update_running_stats(bn2, mean2, var2, M2)
+    return out
 
 
 class _SpatialEncodingTrain(torch.autograd.Function):
@@ -391,6 +469,9 @@ class MLGA(nn.Module):
         for block in self.blocks[:-1]:
             f = block(f)
         last = self.blocks[-1]
+        if fused_training(last.inner.bn, f.numel() // f.shape[-1]) and last.outer.bn.training and last.inner.act:
+            K, D = f.shape[-2:]
+            return residual_pool_train(last, f.reshape(-1, K, D)).reshape(*f.shape[:-2], D)
         return residual_max_mean_pool(last.branch(f), f)
 
     def _pool_(self, f: torch.Tensor) -> torch.Tensor:
