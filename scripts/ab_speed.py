@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from pointenet.benchmarks.runner import _calibrated, _train_step
+from pointenet.benchmarks.runner import _calibrated, _train_step, sample_inputs
 from pointenet.engine.runtime import tune_allocator
 
 
@@ -49,12 +49,12 @@ def main() -> None:
         new = _calibrated(args.preset, torch.device("cpu"))
         old = base_models.create_model(preset=args.preset)
         old.load_state_dict(new.state_dict())
-        x = torch.rand(16, new.num_points, 3, generator=torch.Generator().manual_seed(1))
+        x = sample_inputs(new, 16, torch.Generator().manual_seed(1))
         if args.mode == "eval":
             new.eval(), old.eval()
             torch.set_grad_enabled(False)
-            print(f"max abs output difference: {float((new(x) - old(x)).abs().max()):.2e}")
-            fns = {"this": lambda: new(x), "base": lambda: old(x)}
+            print(f"max abs output difference: {float((new(*x) - old(*x)).abs().max()):.2e}")
+            fns = {"this": lambda: new(*x), "base": lambda: old(*x)}
         else:
             new.train(), old.train()
             fns = {"this": _train_step(new, x), "base": _train_step(old, x)}

@@ -208,3 +208,59 @@ def test_residual_pool_train_matches_autograd_composition(monkeypatch):
         assert torch.allclose(p.grad, q.grad, rtol=0, atol=1e-10), name
     for p, q in zip(fused.buffers(), plain.buffers()):
         assert torch.allclose(p.double(), q.double(), rtol=0, atol=1e-12)
+
+
+def _calibrated_partseg():
+    torch.manual_seed(0)
+    model = create_model("pointenet-partseg", num_parts=9, num_categories=3, num_points=256, embed_dim=12, k=10,
+                         reducers=(2, 2, 2, 2), surface_neighbours=(10, 6, None, None),
+                         decoder_dims=(48, 32, 24, 16), decoder_blocks=(2, 1, 1, 1), global_dim=8,
+                         category_dim=8, head_dim=16, maa_tail="linear")
+    with torch.no_grad():
+        model(torch.rand(4, 256, 6), torch.tensor([0, 1, 2, 1]))  # non-trivial running statistics
+    return model
+
+
+def test_fast_partseg_equals_literal_reference_eval():
+    fast = _calibrated_partseg().eval()
+    ref = reference_from(fast).eval()
+    g = torch.Generator().manual_seed(4)
+    x = torch.cat([torch.rand(3, 256, 3, generator=g), torch.nn.functional.normalize(torch.randn(3, 256, 3, generator=g), dim=-1)], -1)
+    cat = torch.tensor([2, 0, 1])
+    with torch.no_grad():
+        a, b = fast(x, cat), ref(x, cat)
+    assert a.shape == b.shape == (3, 256, 9)
+    assert ((a - b).abs().max() / b.abs().max()) <= 1e-4
+    with torch.no_grad():  # the comparison can fail: another category gives other logits
+        assert ((fast(x, torch.tensor([0, 0, 1])) - b).abs().max() / b.abs().max()) > 1e-3
+
+
+def test_fast_partseg_equals_reference_in_training_mode_gradients():
+    fast, ref = _calibrated_partseg().train(), None
+    ref = reference_from(fast).train()
+    for m in (fast, ref):
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.Dropout):
+                mod.p = 0.0
+    g = torch.Generator().manual_seed(5)
+    x = torch.cat([torch.rand(2, 256, 3, generator=g), torch.nn.functional.normalize(torch.randn(2, 256, 3, generator=g), dim=-1)], -1)
+    cat = torch.tensor([1, 2])
+    a, b = fast(x, cat), ref(x, cat)
+    assert torch.allclose(a, b, rtol=1e-3, atol=1e-3)
+    a.square().sum().backward()
+    b.square().sum().backward()
+    ga = fast.decoder[0].fuse.linear.weight.grad
+    gb = ref.decoder[0].fuse[0].weight.grad.squeeze(-1)
+    assert (ga - gb).norm() / gb.norm() < 1e-2
+
+
+@pytest.mark.parametrize("preset", ["synthetic", "synthetic-parts"])
+def test_bench_compares_fast_and_reference_outputs(preset):
+    """``pointenet bench``'s runner on a classification and a part-segmentation preset: equal
+    outputs (the figure the issue bounds by 1e-4) and every timing reported (not asserted on)."""
+    from pointenet.benchmarks.runner import compare
+
+    res = compare(preset, batch=2, repeat=1)
+    assert res["max_rel_diff"] <= 1e-4
+    for key in ("speedup_infer", "speedup_infer_b1", "speedup_train", "fast_train_step_ms", "ref_latency_b2_ms"):
+        assert res[key] > 0

@@ -1,7 +1,8 @@
 """Literal reference PointeNet, written straight from the paper's equations in the ``[B, C, G, K]``
 layout of the authors' code (1x1 convolutions, batch norm, explicit concatenation with repeated
-centre features, PosE permuted to channels-first). It is the numerical oracle of the fast models
-in ``pointenet.models`` and the baseline of ``pointenet bench``; it is not part of the package.
+centre features, PosE permuted to channels-first): the shape classifier and the part segmenter
+(PointNet++-style feature propagation, global context, category token). It is the numerical oracle
+of the fast models in ``pointenet.models`` and the baseline of ``pointenet bench``.
 
 Weights come from a fast model (:func:`reference_from`), so both compute with the same numbers.
 """
@@ -173,6 +174,67 @@ class RefCls(nn.Module):
         return self.classifier(x.max(-1)[0] + x.mean(-1))
 
 
+def three_interpolate(xyz, src_xyz, src_x, eps=1e-8):
+    """[B, N, 3], [B, S, 3], [B, C, S] -> [B, C, N]: inverse squared-distance weights over the 3
+    nearest sparse points (all of them when S < 3), normalised to sum 1."""
+    B, N, _ = xyz.shape
+    S = src_xyz.shape[1]
+    if S == 1:
+        return src_x.repeat(1, 1, N)
+    d, idx = square_distance(xyz, src_xyz).clamp_min(0).sort(dim=-1)
+    d, idx = d[:, :, :3], idx[:, :, :3]
+    w = 1.0 / (d + eps)
+    w = w / torch.sum(w, dim=2, keepdim=True)
+    up = torch.sum(index_points(src_x.permute(0, 2, 1), idx) * w.view(B, N, -1, 1), dim=2)
+    return up.permute(0, 2, 1)
+
+
+class RefFP(nn.Module):
+    def __init__(self, fast_fp):
+        super().__init__()
+        lin = fast_fp.fuse.linear
+        self.fuse = conv_bn(lin.in_features, lin.out_features, 1, bias=True)
+        self.refine = nn.Sequential(*[Res(lin.out_features, lin.out_features, 1) for _ in fast_fp.refine])
+
+    def forward(self, xyz, skip, src_xyz, src_x):
+        up = three_interpolate(xyz, src_xyz, src_x)
+        return self.refine(self.fuse(torch.cat([skip, up], dim=1)))
+
+
+class RefPartSeg(nn.Module):
+    def __init__(self, fast):
+        super().__init__()
+        self.features_kind, self.num_categories = fast.input_features, fast.num_categories
+        self.mge = RefMGE(fast.encoder)
+        self.decoder = nn.ModuleList(RefFP(fp) for fp in fast.decoder)
+        self.global_maps = nn.ModuleList(conv_bn(m.linear.in_features, m.linear.out_features, 1, bias=True)
+                                         for m in fast.global_maps)
+        g = fast.global_fuse.linear
+        self.global_fuse = conv_bn(g.in_features, g.out_features, 1, bias=True)
+        self.category_map = nn.Sequential(*[conv_bn(m.linear.in_features, m.linear.out_features, 1, bias=True)
+                                            for m in fast.category_map])
+        h, out = fast.head[0].linear, fast.head[2]
+        self.classifier = nn.Sequential(conv_bn(h.in_features, h.out_features, 1, bias=True, act=False),
+                                        nn.Dropout(fast.head[1].p), nn.Conv1d(out.in_features, out.out_features, 1))
+
+    def forward(self, points, category):
+        from pointenet.models.inputs import input_features
+
+        xyz = points[..., :3].contiguous()
+        xyzs, feats = self.mge(xyz, input_features(points, self.features_kind).permute(0, 2, 1))
+        xyzs, feats = xyzs[::-1], feats[::-1]  # deepest first
+        x = feats[0]
+        for i, fp in enumerate(self.decoder):
+            x = fp(xyzs[i + 1], feats[i + 1], xyzs[i], x)
+        context = torch.cat([m(f).max(-1, keepdim=True)[0] for m, f in zip(self.global_maps, feats)], dim=1)
+        context = self.global_fuse(context)
+        one_hot = nn.functional.one_hot(category.long(), self.num_categories).float().unsqueeze(-1)
+        token = self.category_map(one_hot)
+        N = x.shape[-1]
+        x = torch.cat([x, context.repeat(1, 1, N), token.repeat(1, 1, N)], dim=1)
+        return self.classifier(x).permute(0, 2, 1)
+
+
 # ---------------------------------------------------------------- weights from the fast model
 def _copy(conv_bn_pair, fast_linear_bn):
     conv, bn = conv_bn_pair[0], conv_bn_pair[1]
@@ -188,32 +250,61 @@ def _copy_res(ref_res, fast_res):
 
 
 def reference_from(fast: nn.Module) -> nn.Module:
-    """A literal reference classifier holding exactly the weights (and BN statistics) of ``fast``
-    (a ``pointenet-cls`` with all three geometry branches and MAA)."""
-    ref = RefCls(fast)
+    """A literal reference model holding exactly the weights (and BN statistics) of ``fast``: a
+    ``pointenet-cls`` or ``pointenet-partseg`` with all three geometry branches and MAA."""
+    from pointenet.models.pointenet import PointeNetPartSeg
+
+    ref = RefPartSeg(fast) if isinstance(fast, PointeNetPartSeg) else RefCls(fast)
     with torch.no_grad():
-        _copy(ref.mge.raw_point_embed, fast.encoder.embed)
-        for fs, rs in zip(fast.encoder.stages, ref.mge.stages):
-            if list(fs.cfg.branches) != ["spatial", "normal", "curvature"] or fs.cfg.aggregation != "maa":
-                raise ValueError("the reference implements the full model (three branches, MAA) only")
-            _copy(rs.linear1, fs.spatial.linear)
-            for rb, fb in zip(rs.linear2, fs.blocks):
-                _copy_res(rb, fb)
-            if rs.surface:
-                _copy(rs.norm_embedding, fs.embed["normal"].embed)
-                _copy(rs.curv_embedding, fs.embed["curvature"].embed)
-                rs.alpha.copy_(fs.aggregate.alpha)
-                rs.beta.copy_(fs.aggregate.beta)
-                if fs.cfg.maa_tail == "linear":
-                    _copy(rs.tail, fs.aggregate.tail)
-                elif fs.cfg.maa_tail == "residual":
-                    _copy_res(rs.tail, fs.aggregate.tail)
-        heads = [m for m in fast.head if not isinstance(m, nn.Dropout)]
-        r_lin = [m for m in ref.classifier if isinstance(m, nn.Linear)]
-        r_bn = [m for m in ref.classifier if isinstance(m, nn.BatchNorm1d)]
-        for i, m in enumerate(heads):
-            lin = m if isinstance(m, nn.Linear) else m.linear
-            r_lin[i].load_state_dict(lin.state_dict())
-            if not isinstance(m, nn.Linear):
-                r_bn[i].load_state_dict(m.bn.state_dict())
+        _copy_mge(ref.mge, fast.encoder)
+        if isinstance(ref, RefPartSeg):
+            _copy_partseg(ref, fast)
+        else:
+            _copy_cls_head(ref, fast)
     return ref.train(fast.training)
+
+
+def _copy_partseg(ref, fast):
+    for rf, ff in zip(ref.decoder, fast.decoder):
+        _copy(rf.fuse, ff.fuse)
+        for rb, fb in zip(rf.refine, ff.refine):
+            _copy_res(rb, fb)
+    for rm, fm in zip(ref.global_maps, fast.global_maps):
+        _copy(rm, fm)
+    _copy(ref.global_fuse, fast.global_fuse)
+    for rm, fm in zip(ref.category_map, fast.category_map):
+        _copy(rm, fm)
+    _copy(ref.classifier[0], fast.head[0])
+    out = fast.head[2]
+    ref.classifier[2].weight.copy_(out.weight.view_as(ref.classifier[2].weight))
+    ref.classifier[2].bias.copy_(out.bias)
+
+
+def _copy_mge(ref_mge, encoder):
+    _copy(ref_mge.raw_point_embed, encoder.embed)
+    for fs, rs in zip(encoder.stages, ref_mge.stages):
+        if list(fs.cfg.branches) != ["spatial", "normal", "curvature"] or fs.cfg.aggregation != "maa":
+            raise ValueError("the reference implements the full model (three branches, MAA) only")
+        _copy(rs.linear1, fs.spatial.linear)
+        for rb, fb in zip(rs.linear2, fs.blocks):
+            _copy_res(rb, fb)
+        if rs.surface:
+            _copy(rs.norm_embedding, fs.embed["normal"].embed)
+            _copy(rs.curv_embedding, fs.embed["curvature"].embed)
+            rs.alpha.copy_(fs.aggregate.alpha)
+            rs.beta.copy_(fs.aggregate.beta)
+            if fs.cfg.maa_tail == "linear":
+                _copy(rs.tail, fs.aggregate.tail)
+            elif fs.cfg.maa_tail == "residual":
+                _copy_res(rs.tail, fs.aggregate.tail)
+
+
+def _copy_cls_head(ref, fast):
+    heads = [m for m in fast.head if not isinstance(m, nn.Dropout)]
+    r_lin = [m for m in ref.classifier if isinstance(m, nn.Linear)]
+    r_bn = [m for m in ref.classifier if isinstance(m, nn.BatchNorm1d)]
+    for i, m in enumerate(heads):
+        lin = m if isinstance(m, nn.Linear) else m.linear
+        r_lin[i].load_state_dict(lin.state_dict())
+        if not isinstance(m, nn.Linear):
+            r_bn[i].load_state_dict(m.bn.state_dict())

@@ -30,24 +30,42 @@ def _median_times(fns: dict[str, Callable[[], None]], repeat: int) -> dict[str, 
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+def sample_inputs(model: torch.nn.Module, batch: int, generator: torch.Generator,
+                  device: torch.device | str = "cpu") -> tuple[torch.Tensor, ...]:
+    """Random inputs for ``model``: points ``[batch, N, 3]`` in the unit cube (``[batch, N, 6]``
+    with unit normals when the model reads them), and category ids ``[batch]`` for a part
+    segmenter."""
+    n = model.num_points
+    points = torch.rand(batch, n, 3, generator=generator)
+    if "normal" in model.input_features:
+        normals = torch.nn.functional.normalize(torch.randn(batch, n, 3, generator=generator), dim=-1)
+        points = torch.cat([points, normals], -1)
+    if hasattr(model, "num_categories"):
+        return points.to(device), torch.randint(0, model.num_categories, (batch,), generator=generator).to(device)
+    return (points.to(device),)
+
+
 def _calibrated(preset: str, device: torch.device) -> torch.nn.Module:
     """The preset's model with non-trivial batch-norm statistics (a few train-mode passes)."""
     torch.manual_seed(0)
     model = create_model(preset=preset).to(device)
-    n = model.num_points
+    g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for _ in range(2):
-            model(torch.rand(8, n, 3, device=device))
+            model(*sample_inputs(model, 8, g, device))
     return model
 
 
-def _train_step(model: torch.nn.Module, x: torch.Tensor) -> Callable[[], None]:
+def _train_step(model: torch.nn.Module, inputs: tuple[torch.Tensor, ...]) -> Callable[[], None]:
+    """One SGD step on ``inputs`` (cross-entropy against class 0 of every output row)."""
     opt = torch.optim.SGD(model.parameters(), lr=1e-4, momentum=0.9)
-    target = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
 
     def step():
         opt.zero_grad(set_to_none=True)
-        torch.nn.functional.cross_entropy(model(x), target).backward()
+        logits = model(*inputs)
+        logits = logits.reshape(-1, logits.shape[-1])
+        target = torch.zeros(logits.shape[0], dtype=torch.long, device=logits.device)
+        torch.nn.functional.cross_entropy(logits, target).backward()
         opt.step()
     return step
 
@@ -55,19 +73,19 @@ def _train_step(model: torch.nn.Module, x: torch.Tensor) -> Callable[[], None]:
 def compare(preset: str = "modelnet40", batch: int = 16, repeat: int = 5,
             device: str = "cpu") -> dict[str, Any]:
     """Latency (batch 1 and ``batch``), throughput, training-step time and output difference of
-    the fast model and the literal reference with the same weights."""
+    the fast model and the literal reference with the same weights (a classification or
+    part-segmentation preset)."""
     dev = torch.device(device)
     fast = _calibrated(preset, dev).eval()
     ref = reference_from(fast).to(dev).eval()
     g = torch.Generator().manual_seed(1)
-    x1 = torch.rand(1, fast.num_points, 3, generator=g).to(dev)
-    xb = torch.rand(batch, fast.num_points, 3, generator=g).to(dev)
+    x1, xb = sample_inputs(fast, 1, g, dev), sample_inputs(fast, batch, g, dev)
     with torch.no_grad():
-        a, b = fast(xb), ref(xb)
+        a, b = fast(*xb), ref(*xb)
         max_rel = float((a - b).abs().max() / b.abs().max().clamp_min(1e-12))
 
         def infer(m, x):
-            return lambda: m(x)
+            return lambda: m(*x)
         t1 = _median_times({"fast": infer(fast, x1), "ref": infer(ref, x1)}, repeat)
         tb = _median_times({"fast": infer(fast, xb), "ref": infer(ref, xb)}, repeat)
     fast.train()

@@ -9,7 +9,7 @@ import multiprocessing as mp
 
 def add_parser(sub) -> None:
     p = sub.add_parser("bench", help="time a preset against the literal reference implementation")
-    p.add_argument("--preset", default="modelnet40", help="a classification preset (default modelnet40)")
+    p.add_argument("--preset", default="modelnet40", help="a classification or part-segmentation preset (default modelnet40)")
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--repeat", type=int, default=5, help="timed runs per figure (medians are reported)")
     p.add_argument("--points", type=int, default=None, help="also time scene-scale MGE on N points, e.g. 16384")
@@ -39,12 +39,12 @@ def _peak_rss(job: str, preset: str, batch: int, points: int | None, device: str
     else:
         name, mode = job.split("_")
         model = runner._calibrated(preset, torch.device(device))
-        x = torch.rand(batch, model.num_points, 3, device=device)
+        x = runner.sample_inputs(model, batch, torch.Generator().manual_seed(1), device)
         if name == "ref":
             model = runner.reference_from(model)
         if mode == "infer":
             with torch.no_grad():
-                model.eval()(x)
+                model.eval()(*x)
         else:
             runner._train_step(model.train(), x)()
     queue.put((_vm_hwm_kib(), base))
