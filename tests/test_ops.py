@@ -63,19 +63,32 @@ def test_knn_matches_full_sort(max_block):
     assert torch.allclose(d2, ref_d[..., :9], atol=1e-6)
 
 
-@pytest.mark.parametrize("n,k,groups", [(1000, 10, 7), (1024, 40, 4), (515, 8, 5), (300, 9, None)])
-def test_smallest_by_groups_matches_topk(n, k, groups):
+@pytest.mark.parametrize("n,k,groups", [(1000, 10, 7), (1024, 40, 4), (515, 8, 5), (300, 9, None), (300, 9, 1)])
+def test_smallest_equals_stable_sort(n, k, groups):
+    """Pruned (or plain) selection against a full stable sort, ties included: the same values and
+    the same columns in the same order (ties go to the lower column)."""
     from pointenet.ops.knn import smallest
 
     g = torch.Generator().manual_seed(n)
-    d = torch.rand(3, 50, n, generator=g)
-    d[0, 0, :] = d[0, 0, :1]  # a row of ties: any k columns are right, the values must agree
+    d = torch.randint(0, 60, (3, 50, n), generator=g).float()  # many exact ties, at the k-th place too
+    d[0, 0, :] = 7.0  # a row of ties only
+    d[1] = torch.rand(50, n, generator=g)
     v, cols = smallest(d, k, groups)
-    ref_v, ref_cols = d.topk(k, -1, largest=False, sorted=True)
-    assert torch.equal(v, ref_v)
-    assert torch.equal(d.gather(-1, cols), v)  # the columns hold those values
-    assert torch.equal(cols[1:].sort(-1).values, ref_cols[1:].sort(-1).values)
-    assert (cols.sort(-1).values.diff(dim=-1) > 0).all()  # k distinct columns
+    ref_v, ref_cols = torch.sort(d, dim=-1, stable=True)
+    assert torch.equal(v, ref_v[..., :k])
+    assert torch.equal(cols, ref_cols[..., :k])
+
+
+def test_break_ties_hand_cases():
+    from pointenet.ops.knn import break_ties
+
+    d = torch.tensor([[3.0, 1.0, 2.0, 1.0, 1.0], [2.0, 1.0, 1.0, 0.0, 5.0]])
+    v, c = break_ties(d, torch.tensor([[1.0, 1.0, 1.0], [0.0, 1.0, 1.0]]), torch.tensor([[4, 3, 1], [3, 2, 1]]), 2)
+    assert c.tolist() == [[1, 3], [3, 1]] and v.tolist() == [[1.0, 1.0], [0.0, 1.0]]
+    v, c = break_ties(d[1:], torch.tensor([[0.0, 1.0, 1.0, 2.0]]), torch.tensor([[3, 2, 1, 0]]), 3)
+    assert c.tolist() == [[3, 1, 2]]
+    v, c = break_ties(d[1:], torch.tensor([[0.0, 1.0, 1.0, 2.0, 5.0]]), torch.tensor([[3, 2, 1, 0, 4]]), 5)
+    assert c.tolist() == [[3, 1, 2, 0, 4]]  # k = N: no extra entry
 
 
 def test_knn_pruned_equals_brute_force_on_large_rows():

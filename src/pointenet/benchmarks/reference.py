@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from pointenet.ops.knn import break_ties  # topk leaves exact ties unspecified: ties by index, as the fast models
+
 
 # ---------------------------------------------------------------- non-learnable steps (eqs. 1, 4-6)
 def square_distance(src, dst):
@@ -141,7 +143,9 @@ class RefMGE(nn.Module):
             xt = x.permute(0, 2, 1)
             idx = fps(xyz, xyz.shape[1] // r)
             lc_xyz, lc_x = index_points(xyz, idx), index_points(xt, idx)
-            knn_idx = torch.topk(square_distance(lc_xyz, xyz), self.k, dim=-1, largest=False, sorted=True)[1]
+            dist = square_distance(lc_xyz, xyz)
+            knn = torch.topk(dist, min(self.k + 1, dist.shape[-1]), dim=-1, largest=False, sorted=True)
+            knn_idx = break_ties(dist, *knn, self.k)[1]
             x = stage(lc_xyz, lc_x, index_points(xyz, knn_idx), index_points(xt, knn_idx))
             xyz = lc_xyz
             xyzs.append(xyz)
@@ -181,7 +185,7 @@ def three_interpolate(xyz, src_xyz, src_x, eps=1e-8):
     S = src_xyz.shape[1]
     if S == 1:
         return src_x.repeat(1, 1, N)
-    d, idx = square_distance(xyz, src_xyz).clamp_min(0).sort(dim=-1)
+    d, idx = square_distance(xyz, src_xyz).clamp_min(0).sort(dim=-1, stable=True)
     d, idx = d[:, :, :3], idx[:, :, :3]
     w = 1.0 / (d + eps)
     w = w / torch.sum(w, dim=2, keepdim=True)
