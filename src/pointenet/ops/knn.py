@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from ._checks import check_count, check_points
+from ._checks import check_count, check_points, tracing
 
 #: Upper bound on the number of distance-matrix entries held at once (64 Mi floats = 256 MiB).
 DEFAULT_BLOCK = 1 << 26
@@ -50,8 +50,11 @@ def break_ties(d: torch.Tensor, values: torch.Tensor, cols: torch.Tensor,
     crosses the ``k``-th place. ``topk`` leaves ties unspecified, and which of two equidistant
     points is a neighbour (or which comes first, e.g. inside the surface neighbours) changes a
     model's output. Rows with ties are rare (float32 distances of distinct points, or duplicated
-    points) and fixed alone. Returns ``(values, cols)``, ``[..., k]``.
+    points) and fixed alone. Returns ``(values, cols)``, ``[..., k]``. (Traced or exported graphs
+    keep ``topk``'s order: the fix is data-dependent control flow.)
     """
+    if tracing():
+        return values[..., :k], cols[..., :k]
     if values.shape[-1] > k:
         over = values[..., k] == values[..., k - 1]
         values, cols = values[..., :k].clone(), cols[..., :k].clone()
