@@ -274,3 +274,17 @@ def test_pose_difference_is_pose_of_the_offsets():
     assert torch.equal(in_place, t_nbr[..., :72]) and (in_place.double() - exact).abs().max() < 1e-6
     direct = pose(gather(x, idx) - gather(x, ctr).unsqueeze(-2), 72, 1000.0, 100.0)
     assert (got.double() - exact).abs().max() < (direct.double() - exact).abs().max()
+
+
+@pytest.mark.parametrize("backend", ["torch", "auto"])
+def test_fps_of_an_fps_sample_is_its_prefix(backend):
+    """What MGE's later stages rely on: FPS again over an FPS sample (in pick order) picks its
+    first points, here with duplicated points (ties) in the cloud as well."""
+    from pointenet.nn.mge import _fps_prefix
+
+    g = torch.Generator().manual_seed(11)
+    xyz = torch.rand(3, 400, 3, generator=g)
+    xyz[:, 200:260] = xyz[:, 100:160]  # duplicates
+    first = gather(xyz, farthest_point_sample(xyz, 300, backend=backend))  # more picks than distinct far points need
+    for n in (150, 37, 1):
+        assert torch.equal(farthest_point_sample(first, n, backend=backend), _fps_prefix(first, n))

@@ -503,6 +503,14 @@ class MLGA(nn.Module):
         return self.aggregate([f] + [self.embed[b](geo[b]) for b in self.surface])
 
 
+def _fps_prefix(xyz: torch.Tensor, n: int) -> torch.Tensor:
+    """FPS of ``n`` points from a cloud that is itself an FPS sample in pick order: its first
+    ``n`` points ``[B, n]``. (Pick ``i + 1`` of the larger FPS is the point farthest from picks
+    ``1..i`` among all points, hence also among the sampled ones, ties included, and the start
+    index 0 is pick 1; so sampling again repeats the same picks. Tested against FPS.)"""
+    return torch.arange(n, device=xyz.device).expand(xyz.shape[0], n)
+
+
 class MGE(nn.Module):
     """Multivariate Geometric Encoding: raw-point embedding, then MLGA stages.
 
@@ -546,12 +554,12 @@ class MGE(nn.Module):
     def forward(self, xyz: torch.Tensor, features: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         f = self.embed(features)
         levels = [(xyz, f)]
-        for r, stage in zip(self.reducers, self.stages):
+        for i, (r, stage) in enumerate(zip(self.reducers, self.stages)):
             N = xyz.shape[1]
             if N // r < 1 or N < self.k:
                 raise ValueError(f"too few points: a stage needs at least k={self.k} points and "
                                  f"{r} per group, got {N} (the input needs >= {self.min_points()})")
-            ctr_idx = farthest_point_sample(xyz, N // r)
+            ctr_idx = farthest_point_sample(xyz, N // r) if i == 0 else _fps_prefix(xyz, N // r)
             _, nbr_idx = knn(gather(xyz, ctr_idx), xyz, self.k)
             f = stage(xyz, f, ctr_idx, nbr_idx)
             xyz = gather(xyz, ctr_idx)
