@@ -53,3 +53,29 @@ def test_training_on_cuda_with_mixed_precision(tmp_path, amp):
     losses = [float(r["train_loss"]) for r in csv.DictReader(open(tmp_path / "log.csv"))]
     assert all(torch.isfinite(torch.tensor(losses))) and losses[-1] < losses[0]
     assert 0.0 <= metrics["test_oa"] <= 1.0
+
+
+def test_knn_ties_on_cuda_match_cpu():
+    """Integer coordinates: exact distances on both devices and many exact ties, which the
+    canonical tie order (lower index first) makes equal index by index."""
+    xyz = torch.randint(0, 5, (2, 300, 3), generator=torch.Generator().manual_seed(3)).float()
+    d, i = knn(xyz.cuda(), xyz.cuda(), 10)
+    d0, i0 = knn(xyz, xyz, 10)
+    assert torch.equal(d.cpu(), d0) and torch.equal(i.cpu(), i0)
+
+
+def test_fused_training_step_on_cuda_matches_cpu():
+    """The fused training kernels (eq. 4, residual block + pooling, batch norm) on CUDA: the same
+    loss and parameter gradients as on the CPU."""
+    torch.manual_seed(0)
+    model = create_model("pointenet-cls", num_classes=5, num_points=256, embed_dim=12, k=10,
+                         surface_neighbours=(10, 6, None, None), head_dims=(32, 16), dropout=0.0).train()
+    x = torch.rand(3, 256, 3, generator=torch.Generator().manual_seed(1))
+    target = torch.tensor([0, 3, 1])
+    grads = []
+    for dev in ("cpu", "cuda"):
+        m = model.to(dev)
+        m.zero_grad()
+        torch.nn.functional.cross_entropy(m(x.to(dev)), target.to(dev)).backward()
+        grads.append(torch.cat([p.grad.flatten().cpu() for p in m.parameters() if p.grad is not None]))
+    assert (grads[0] - grads[1]).norm() / grads[0].norm() < 1e-3
