@@ -24,6 +24,22 @@ def test_info_json_reports_release_parameter_counts(capsys, preset, params):
     assert info["flops"] > 0 and info["params_active"] <= params
 
 
+def test_info_flops_do_not_depend_on_the_in_place_eval_path(capsys):
+    """The eval path accumulates products in place (``addmm_``); with gradients on, the same
+    model runs out of place only: both counts must agree (they did not before ``addmm_`` was
+    mapped: 1.08 instead of 2.04 GFLOP)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from pointenet.models import create_model
+
+    _, out, _ = run(capsys, "info", "modelnet40", "--json")
+    model = create_model(preset="modelnet40").eval()
+    with FlopCounterMode(display=False) as counter:
+        model(torch.rand(1, 1024, 3))
+    assert json.loads(out)["flops"] == counter.get_total_flops() > 2e9
+
+
 def test_eval_and_predict_round_trip(capsys, tiny_run, tmp_path):
     code, out, _ = run(capsys, "eval", "--checkpoint", str(tiny_run / "best.pt"), "--json")
     res = json.loads(out)

@@ -12,6 +12,11 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
+def _addmm_flops(self_shape, a_shape, b_shape, out_shape=None, **kwargs) -> int:
+    """FLOPs of ``self += a @ b`` (``[m, k] @ [k, n]``): ``2 m k n``, as the counter's ``addmm``."""
+    return 2 * a_shape[0] * a_shape[1] * b_shape[1]
+
+
 def model_info(preset: str) -> dict:
     """Parameter counts, forward FLOPs per shape and I/O shapes of a preset's model."""
     import torch
@@ -37,7 +42,10 @@ def model_info(preset: str) -> dict:
     (out["loss"] if isinstance(out, dict) else out.sum()).backward()
     active = sum(p.numel() for p in model.parameters() if p.grad is not None)
     model.eval()
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+    # the eval path accumulates some products in place (addmm_), which the counter does not
+    # know: count them as the addmm they are
+    in_place = {torch.ops.aten.addmm_: _addmm_flops}
+    with torch.no_grad(), FlopCounterMode(display=False, custom_mapping=in_place) as counter:
         first = inputs(1)
         out = model(*first)
     info = {"preset": preset, "model": spec["name"],
