@@ -264,3 +264,25 @@ def test_bench_compares_fast_and_reference_outputs(preset):
     assert res["max_rel_diff"] <= 1e-4
     for key in ("speedup_infer", "speedup_infer_b1", "speedup_train", "fast_train_step_ms", "ref_latency_b2_ms"):
         assert res[key] > 0
+
+
+def test_residual_pool_train_shares_the_gradient_of_tied_maxima(monkeypatch):
+    """Duplicated neighbours (identical rows, so every channel's maximum is tied): the fused
+    function's gradients equal autograd through ``amax``, which shares a tied maximum's gradient."""
+    from pointenet.nn.mge import residual_pool_train
+
+    torch.manual_seed(4)
+    fused = layers.ResidualBlock(6, 3).double().train()
+    plain = layers.ResidualBlock(6, 3).double().train()
+    plain.load_state_dict(fused.state_dict())
+    base = torch.randn(10, 4, 6, dtype=torch.float64)
+    x = torch.cat([base, base[:, :2]], 1).requires_grad_()  # neighbours 4, 5 repeat 0, 1
+    x2 = x.detach().clone().requires_grad_()
+    up = torch.randn(10, 6, dtype=torch.float64)
+    (residual_pool_train(fused, x) * up).sum().backward()
+    monkeypatch.setattr(layers, "fused_training", lambda bn, rows: False)
+    z = (plain.branch(x2.reshape(-1, 6)).reshape(10, 6, 6) + x2).relu()
+    ((z.amax(1) + z.mean(1)) * up).sum().backward()
+    assert torch.allclose(x.grad, x2.grad, rtol=0, atol=1e-10)
+    for p, q in zip(fused.parameters(), plain.parameters()):
+        assert torch.allclose(p.grad, q.grad, rtol=0, atol=1e-10)

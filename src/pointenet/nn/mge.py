@@ -71,7 +71,9 @@ class _ResidualPoolTrain(torch.autograd.Function):
 
     The outer batch norm's output and the residual sum are never stored: they are recomputed
     block by block in cache, in forward (pooling) and backward (where the ReLU mask, the pooled
-    gradient and the batch-norm coefficients meet). The input gradient is the residual's
+    gradient and the batch-norm coefficients meet). The max keeps no indices (``max`` with indices
+    costs 5-10x ``amax``): the backward finds the maxima again, and exact ties share the
+    gradient equally, as ``torch.amax``'s own backward does. The input gradient is the residual's
     gradient with the inner product's ``dh1 W1`` accumulated into it in place (no sum of two
     gradient tensors).
 
@@ -91,12 +93,11 @@ class _ResidualPoolTrain(torch.autograd.Function):
         mean2, var2, inv2, M2 = _batch_stats(total, sumsq, M2, eps[1], sync[1])
         scale2 = g2 * inv2
         shift2 = beta2 - mean2 * scale2
-        out, arg = x.new_empty(R, D), torch.empty(R, D, dtype=torch.long, device=x.device)
+        out, peak = x.new_empty(R, D), x.new_empty(R, D)
         for b in blocks:
             z = torch.addcmul(shift2, h2[b], scale2).add_(x[b]).relu_()
-            peak = torch.max(z, 1, out=(out[b], arg[b]))[0]
-            peak += z.mean(1)
-        ctx.save_for_backward(x, w1, h1, y1, mean1, inv1, g1, w2, h2, arg, mean2, inv2, g2, scale2, shift2)
+            torch.add(torch.amax(z, 1, out=peak[b]), z.mean(1), out=out[b])
+        ctx.save_for_backward(x, w1, h1, y1, mean1, inv1, g1, w2, h2, peak, mean2, inv2, g2, scale2, shift2)
         ctx.blocks, ctx.M, ctx.sync, ctx.bias = blocks, (M, M2), sync, (b1 is not None, b2 is not None)
         ctx.mark_non_differentiable(mean1, var1, mean2, var2)
         return out, mean1, var1, M, mean2, var2, M2
@@ -104,15 +105,17 @@ class _ResidualPoolTrain(torch.autograd.Function):
     @staticmethod
     @torch.amp.custom_bwd(device_type="cuda")
     def backward(ctx, grad, *_unused):
-        x, w1, h1, y1, mean1, inv1, g1, w2, h2, arg, mean2, inv2, g2, scale2, shift2 = ctx.saved_tensors
+        x, w1, h1, y1, mean1, inv1, g1, w2, h2, peak, mean2, inv2, g2, scale2, shift2 = ctx.saved_tensors
         R, K, D = x.shape
 
         dx, dh2 = torch.empty_like(x), torch.empty_like(h2)
         gsum, gx = torch.zeros_like(mean2), torch.zeros_like(mean2)
         for b in ctx.blocks:  # d loss / d (BN2 output + x), the residual's gradient, into dx
             gb = grad[b].unsqueeze(1)
-            buf = (gb / K).expand(-1, K, -1).contiguous().scatter_add_(1, arg[b].unsqueeze(1), gb)
-            g = relu_grad(buf, torch.addcmul(shift2, h2[b], scale2).add_(x[b]), out=dx[b])
+            z = torch.addcmul(shift2, h2[b], scale2).add_(x[b])  # before the ReLU
+            top = torch.eq(z, peak[b].unsqueeze(1), out=dx[b])  # the maxima (ties share the gradient)
+            top.mul_(gb / top.sum(1, keepdim=True).clamp_min_(1)).add_(gb / K)
+            g = relu_grad(top, z, out=dx[b])
             gsum += g.sum((0, 1))
             gx += (g * h2[b]).sum((0, 1))
         dg2, dbeta2, a, bb, c = _backward_coefficients(gsum, gx, mean2, inv2, g2, ctx.M[1], ctx.sync[1])
