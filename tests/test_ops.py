@@ -92,12 +92,15 @@ def test_break_ties_hand_cases():
 
 
 def test_knn_pruned_equals_brute_force_on_large_rows():
+    from pointenet.ops.knn import group_size
+
+    assert group_size(2048, 41) > 1  # the grouped selection runs
     g = torch.Generator().manual_seed(5)
     q, r = torch.rand(2, 64, 3, generator=g), torch.rand(2, 2048, 3, generator=g)
-    d2, idx = knn(q, r, 16)
+    d2, idx = knn(q, r, 40)
     ref_d, ref_i = ((q.unsqueeze(2) - r.unsqueeze(1)) ** 2).sum(-1).sort(-1)
-    assert torch.equal(idx, ref_i[..., :16])
-    assert torch.allclose(d2, ref_d[..., :16], atol=1e-6)
+    assert torch.equal(idx, ref_i[..., :40])
+    assert torch.allclose(d2, ref_d[..., :40], atol=1e-6)
 
 
 def test_knn_chunks_bound_the_block(monkeypatch):

@@ -36,8 +36,10 @@ def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def group_size(n: int, k: int) -> int:
     """Columns per group for :func:`smallest` on rows of ``n`` entries (1: no pruning). Grouping
-    pays when the groups' minima and the ``k`` groups' members are both far fewer than ``n``."""
-    return round(0.8 * math.sqrt(n / k)) if n >= 12 * k else 1
+    pays when the groups' minima and the ``k`` groups' members are both far fewer than ``n``, and
+    only where ``topk`` runs an ``nth_element`` over the whole row (``64 k > n``; below that it
+    keeps a heap of ``k``, which is already cheap)."""
+    return round(0.8 * math.sqrt(n / k)) if 12 * k <= n < 64 * k else 1
 
 
 def break_ties(d: torch.Tensor, values: torch.Tensor, cols: torch.Tensor,
