@@ -7,6 +7,7 @@ from torch import nn
 
 from ..nn import MGE, LinearBN, ResidualBlock, max_mean_pool
 from ..ops import three_nn_interpolate
+from ..ops._checks import tracing
 from .inputs import check_input, feature_channels, input_features
 from .registry import register_model
 
@@ -70,7 +71,13 @@ class FeaturePropagation(nn.Module):
 
     def forward(self, xyz, skip, src_xyz, src_feat):
         up = three_nn_interpolate(xyz, src_xyz, src_feat)
-        return self.refine(self.fuse(torch.cat([skip, up], -1)))
+        f = self.fuse(torch.cat([skip, up], -1))
+        if self.training or torch.is_grad_enabled() or tracing():
+            return self.refine(f)
+        x = f.view(-1, f.shape[-1])  # eval: the residual sums in place on the fused features
+        for block in self.refine:
+            x = block.accumulate_(x).relu_()
+        return f
 
 
 class Decoder(nn.ModuleList):
