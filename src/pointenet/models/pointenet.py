@@ -6,8 +6,8 @@ import torch
 from torch import nn
 
 from ..nn import MGE, LinearBN, ResidualBlock, max_mean_pool
+from ..nn.layers import in_place_eval
 from ..ops import three_nn_interpolate
-from ..ops._checks import tracing
 from .inputs import check_input, feature_channels, input_features
 from .registry import register_model
 
@@ -72,7 +72,7 @@ class FeaturePropagation(nn.Module):
     def forward(self, xyz, skip, src_xyz, src_feat):
         up = three_nn_interpolate(xyz, src_xyz, src_feat)
         f = self.fuse(torch.cat([skip, up], -1))
-        if self.training or torch.is_grad_enabled() or tracing():
+        if not in_place_eval(self.training):
             return self.refine(f)
         x = f.view(-1, f.shape[-1])  # eval: the residual sums in place on the fused features
         for block in self.refine:

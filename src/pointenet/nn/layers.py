@@ -14,6 +14,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from ..ops._checks import tracing
+
 
 _CHUNK_BYTES = 1 << 20
 
@@ -26,6 +28,12 @@ def block_rows(row_bytes: int) -> int:
 def _row_chunks(x: torch.Tensor) -> range:
     """Row offsets of ``x [M, C]`` in blocks of about 1 MiB, so that temporaries stay in cache."""
     return range(0, x.shape[0], max(256, block_rows(x.element_size() * x.shape[1])))
+
+
+def in_place_eval(training: bool) -> bool:
+    """Whether a module may overwrite its own intermediates: eval mode, no gradients, and no
+    trace or export (whose graphs must record plain ops, no ``out=`` buffers)."""
+    return not (training or torch.is_grad_enabled() or tracing())
 
 
 def relu_grad(grad: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -283,8 +291,7 @@ class ResidualBlock(nn.Module):
             self._pointenet_shifted = cache
         if not shifted:
             x.add_(b2)
-        h = torch.addmm(cache[3], x, w1.T)
-        return x.addmm_(h.relu_() if self.inner.act else h, w2.T)
+        return x.addmm_(torch.addmm(cache[3], x, w1.T).relu_(), w2.T)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.branch(x)

@@ -10,10 +10,9 @@ from torch import nn
 
 from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_factors,
                    pose_table)
-from ..ops._checks import tracing
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats,
                      batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, folded, fused_training,
-                     relu_grad, synced, update_running_stats)
+                     in_place_eval, relu_grad, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -30,38 +29,51 @@ def max_mean_pool(x: torch.Tensor, dim: int = -2) -> torch.Tensor:
     return peak + x.mean(dim)
 
 
+def _pool_block(z: torch.Tensor, out: torch.Tensor, peak: torch.Tensor) -> None:
+    """Max + mean over ``K`` of one block ``z [m, K, D]`` (after the ReLU) into ``out [m, D]``,
+    keeping the maxima in ``peak [m, D]`` for :func:`_pool_block_grad` (no indices: ``max`` with
+    indices costs 5-10x ``amax``)."""
+    torch.add(torch.amax(z, 1, out=peak), z.mean(1), out=out)
+
+
+def _pool_block_grad(grad: torch.Tensor, z: torch.Tensor, peak: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """Gradient of :func:`_pool_block` of ``relu(z)`` with respect to ``z [m, K, D]`` (before the
+    ReLU), from the pooled gradient ``grad [m, D]``, written into ``out``: ``1/K`` everywhere plus
+    the pooled gradient at the maxima (found again by equality; exact ties share it equally, as
+    ``torch.amax``'s own backward does), masked by the ReLU."""
+    g = grad.unsqueeze(1)
+    top = torch.eq(z, peak.unsqueeze(1), out=out)
+    top.mul_(g / top.sum(1, keepdim=True).clamp_min_(1)).add_(g / z.shape[1])
+    return relu_grad(top, z, out=out)
+
+
 class _ResidualReluPool(torch.autograd.Function):
     """``max_mean_pool(relu(y + x))`` over ``K`` for ``y, x [R, K, D]`` (training path).
 
     The sum, ReLU and pooling run block by block in cache and ``relu(y + x)`` is never stored;
-    the backward rebuilds each block's gradient (``1/K`` everywhere plus the pooled gradient at the
-    arg-max, masked by the ReLU) in cache and writes it once. The same gradient goes to ``y`` and
-    ``x``.
+    the backward rebuilds each block's gradient (:func:`_pool_block_grad`) in cache and writes it
+    once. The same gradient goes to ``y`` and ``x``.
     """
 
     @staticmethod
     def forward(ctx, y, x):
         R, K, D = y.shape
         step = block_rows(y.element_size() * K * D)
-        out, arg = y.new_empty(R, D), torch.empty(R, D, dtype=torch.long, device=y.device)
+        out, peak = y.new_empty(R, D), y.new_empty(R, D)
         for s in range(0, R, step):
-            z = (y[s:s + step] + x[s:s + step]).relu_()
-            peak = torch.max(z, 1, out=(out[s:s + step], arg[s:s + step]))[0]
-            peak += z.mean(1)
-        ctx.save_for_backward(y, x, arg)
+            blk = slice(s, s + step)
+            _pool_block((y[blk] + x[blk]).relu_(), out[blk], peak[blk])
+        ctx.save_for_backward(y, x, peak)
         ctx.step = step
         return out
 
     @staticmethod
     def backward(ctx, grad):
-        y, x, arg = ctx.saved_tensors
-        R, K, D = y.shape
+        y, x, peak = ctx.saved_tensors
         dy = torch.empty_like(y)
-        for s in range(0, R, ctx.step):
+        for s in range(0, y.shape[0], ctx.step):
             blk = slice(s, s + ctx.step)
-            g = grad[blk].unsqueeze(1)
-            buf = (g / K).expand(-1, K, -1).contiguous().scatter_add_(1, arg[blk].unsqueeze(1), g)
-            dy[blk] = relu_grad(buf, y[blk] + x[blk])
+            _pool_block_grad(grad[blk], y[blk] + x[blk], peak[blk], dy[blk])
         return dy, dy
 
 
@@ -71,9 +83,8 @@ class _ResidualPoolTrain(torch.autograd.Function):
 
     The outer batch norm's output and the residual sum are never stored: they are recomputed
     block by block in cache, in forward (pooling) and backward (where the ReLU mask, the pooled
-    gradient and the batch-norm coefficients meet). The max keeps no indices (``max`` with indices
-    costs 5-10x ``amax``): the backward finds the maxima again, and exact ties share the
-    gradient equally, as ``torch.amax``'s own backward does. The input gradient is the residual's
+    gradient and the batch-norm coefficients meet; :func:`_pool_block`, :func:`_pool_block_grad`).
+    The input gradient is the residual's
     gradient with the inner product's ``dh1 W1`` accumulated into it in place (no sum of two
     gradient tensors).
 
@@ -95,8 +106,7 @@ class _ResidualPoolTrain(torch.autograd.Function):
         shift2 = beta2 - mean2 * scale2
         out, peak = x.new_empty(R, D), x.new_empty(R, D)
         for b in blocks:
-            z = torch.addcmul(shift2, h2[b], scale2).add_(x[b]).relu_()
-            torch.add(torch.amax(z, 1, out=peak[b]), z.mean(1), out=out[b])
+            _pool_block(torch.addcmul(shift2, h2[b], scale2).add_(x[b]).relu_(), out[b], peak[b])
         ctx.save_for_backward(x, w1, h1, y1, mean1, inv1, g1, w2, h2, peak, mean2, inv2, g2, scale2, shift2)
         ctx.blocks, ctx.M, ctx.sync, ctx.bias = blocks, (M, M2), sync, (b1 is not None, b2 is not None)
         ctx.mark_non_differentiable(mean1, var1, mean2, var2)
@@ -106,16 +116,11 @@ class _ResidualPoolTrain(torch.autograd.Function):
     @torch.amp.custom_bwd(device_type="cuda")
     def backward(ctx, grad, *_unused):
         x, w1, h1, y1, mean1, inv1, g1, w2, h2, peak, mean2, inv2, g2, scale2, shift2 = ctx.saved_tensors
-        R, K, D = x.shape
-
+        D = x.shape[-1]
         dx, dh2 = torch.empty_like(x), torch.empty_like(h2)
         gsum, gx = torch.zeros_like(mean2), torch.zeros_like(mean2)
         for b in ctx.blocks:  # d loss / d (BN2 output + x), the residual's gradient, into dx
-            gb = grad[b].unsqueeze(1)
-            z = torch.addcmul(shift2, h2[b], scale2).add_(x[b])  # before the ReLU
-            top = torch.eq(z, peak[b].unsqueeze(1), out=dx[b])  # the maxima (ties share the gradient)
-            top.mul_(gb / top.sum(1, keepdim=True).clamp_min_(1)).add_(gb / K)
-            g = relu_grad(top, z, out=dx[b])
+            g = _pool_block_grad(grad[b], torch.addcmul(shift2, h2[b], scale2).add_(x[b]), peak[b], dx[b])
             gsum += g.sum((0, 1))
             gx += (g * h2[b]).sum((0, 1))
         dg2, dbeta2, a, bb, c = _backward_coefficients(gsum, gx, mean2, inv2, g2, ctx.M[1], ctx.sync[1])
@@ -331,7 +336,7 @@ class SpatialEncoding(nn.Module):
         if fused_training(bn, rows.numel()) and not (kind == "offsets" and src.requires_grad):
             yield encode_train(proj, ctr, rows, self._weights(kind, src, factors, rows), bn)
             return
-        fused = not (torch.is_grad_enabled() or bn.training or tracing())  # (no out= ops in exports)
+        fused = in_place_eval(bn.training)
         step = block_rows or rows.shape[0]
         for s in range(0, rows.shape[0], step):
             blk = slice(s, s + step)
@@ -472,7 +477,7 @@ class MLGA(nn.Module):
         for block in self.blocks[:-1]:
             f = block(f)
         last = self.blocks[-1]
-        if fused_training(last.inner.bn, f.numel() // f.shape[-1]) and last.outer.bn.training and last.inner.act:
+        if fused_training(last.inner.bn, f.numel() // f.shape[-1]) and last.outer.bn.training:
             K, D = f.shape[-2:]
             return residual_pool_train(last, f.reshape(-1, K, D)).reshape(*f.shape[:-2], D)
         return residual_max_mean_pool(last.branch(f), f)
@@ -487,7 +492,7 @@ class MLGA(nn.Module):
 
     def _in_place(self) -> bool:
         """Whether the residual blocks run in place on the encodings (eval, no gradients, no export)."""
-        return len(self.blocks) > 0 and not (self.training or torch.is_grad_enabled() or tracing())
+        return len(self.blocks) > 0 and in_place_eval(self.training)
 
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, ctr_idx: torch.Tensor,
                 nbr_idx: torch.Tensor) -> torch.Tensor:

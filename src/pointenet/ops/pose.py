@@ -43,7 +43,6 @@ def pose(x: torch.Tensor, out_dim: int, alpha: float = 1000.0, beta: float = 100
     return out.flatten(-2)
 
 
-
 def pose_table(x: torch.Tensor, out_dim: int, alpha: float = 1000.0, beta: float = 100.0,
                dtype: torch.dtype | None = None) -> torch.Tensor:
     """``pose(x)`` beside its sine/cosine-swapped copy, for :func:`pose_difference`.
@@ -62,6 +61,7 @@ def pose_table(x: torch.Tensor, out_dim: int, alpha: float = 1000.0, beta: float
     out[..., 0, :, 0, :], out[..., 0, :, 1, :] = sin, cos
     out[..., 1, :, 0, :], out[..., 1, :, 1, :] = cos, sin
     return out.flatten(-4)
+
 
 def pose_factors(t_ctr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-centre factors of :func:`pose_difference`: ``[cos_c, cos_c]`` and ``[-sin_c, sin_c]``
