@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from ..engine.config import DEFAULT_PRESET, load_config
+from ..engine.distributed import shutdown_distributed
 
 
 def add_parser(sub) -> None:
@@ -34,6 +35,7 @@ def run(args) -> int:
     if args.resume is not None:
         trainer.resume(args.resume or out / "last.pt")
     metrics = trainer.fit()
+    shutdown_distributed(trainer.dist)
     if not trainer.dist.is_main:  # torchrun: rank 0 reports
         return 0
     if args.json:

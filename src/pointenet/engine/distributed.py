@@ -82,3 +82,11 @@ def broadcast_from_main(obj: Any, info: DistInfo) -> Any:
 def barrier(info: DistInfo) -> None:
     if info.enabled:
         dist.barrier()
+
+
+def shutdown_distributed(info: DistInfo) -> None:
+    """Leave the process group once every rank is done (a process exiting with gloo's threads
+    still running aborted now and then: "terminate called without an active exception")."""
+    if info.enabled and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
