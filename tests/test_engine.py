@@ -2,10 +2,15 @@
 
 import csv
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 
+from pointenet.engine import runtime
 from pointenet.engine.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from pointenet.engine.config import apply_override, load_config
 from pointenet.engine.trainer import Trainer
@@ -105,3 +110,56 @@ def test_slim_checkpoint_predicts_the_same_and_drops_paths(tiny_run, tmp_path):
     x = torch.rand(2, 128, 3)
     with torch.no_grad():
         assert torch.equal(model_from_checkpoint(slim)(x), model_from_checkpoint(ckpt)(x))
+
+
+
+_FAULTS = """
+import resource, torch
+from pointenet.benchmarks.reference import reference_from
+from pointenet.benchmarks.runner import _calibrated, sample_inputs
+from pointenet.engine.runtime import allocator_setting, tune_allocator
+applied = tune_allocator()
+torch.set_num_threads(1)
+fast = _calibrated("modelnet40", torch.device("cpu"))
+ref = reference_from(fast).eval()
+x = sample_inputs(fast, 4, torch.Generator().manual_seed(0))
+with torch.no_grad():
+    ref(*x)  # warm-up: the heap grows to its working size once
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(3):
+        ref(*x)
+print(applied, allocator_setting(), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
+@pytest.mark.parametrize("tuned", [True, False])
+def test_tuned_allocator_reuses_freed_tensors(tuned):
+    """Oracle: page faults. Once the heap has grown, repeating the reference's forward (large
+    [B, C, G, K] temporaries) needs no new pages with the tuning; glibc's default maps and faults
+    in each large block again (~440,000 faults here). The trim threshold once wrapped to 0 in
+    ``mallopt``'s C int, which gave every freed block back (~620,000)."""
+    env = dict(os.environ, POINTENET_NO_MALLOPT="" if tuned else "1")
+    out = subprocess.run([sys.executable, "-c", _FAULTS], env=env, capture_output=True, text=True, check=True)
+    applied, setting, faults = out.stdout.split()
+    assert (applied, setting) == (("True", "tuned") if tuned else ("False", "default"))
+    if tuned:
+        assert int(faults) < 2000
+    elif "[always]" not in Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text():
+        assert int(faults) > 20000  # a fresh mmap per large block (fewer with huge pages always on)
+
+
+def test_allocator_settings_fit_a_c_int(monkeypatch):
+    """``mallopt(int, int)``: every value passed must fit, or ctypes wraps it silently."""
+    calls = []
+
+    class FakeLibc:
+        class mallopt:  # noqa: N801 - stands in for the C function
+            def __new__(cls, param, value):
+                calls.append((param, value))
+                return 1
+    monkeypatch.delenv("POINTENET_NO_MALLOPT", raising=False)
+    monkeypatch.setattr(runtime.sys, "platform", "linux")
+    monkeypatch.setattr(runtime.ctypes, "CDLL", lambda name: FakeLibc)
+    assert runtime.tune_allocator()
+    assert calls == [(-4, 0), (-1, 2**31 - 1)]  # M_MMAP_MAX = 0, M_TRIM_THRESHOLD = INT_MAX

@@ -12,6 +12,7 @@ from typing import Any, Callable
 
 import torch
 
+from ..engine.runtime import allocator_setting
 from ..models import create_model
 from .reference import reference_from
 
@@ -92,7 +93,8 @@ def compare(preset: str = "modelnet40", batch: int = 16, repeat: int = 5,
     ref.train()
     tt = _median_times({"fast": _train_step(fast, xb), "ref": _train_step(ref, xb)}, max(3, repeat // 2))
     out: dict[str, Any] = {"preset": preset, "device": str(dev), "batch": batch, "repeat": repeat,
-                           "threads": torch.get_num_threads(), "max_rel_diff": max_rel}
+                           "threads": torch.get_num_threads(), "allocator": allocator_setting(),
+                           "max_rel_diff": max_rel}
     for name in ("fast", "ref"):
         out[f"{name}_latency_b1_ms"] = 1000 * t1[name]
         out[f"{name}_latency_b{batch}_ms"] = 1000 * tb[name]

@@ -7,6 +7,7 @@ import os
 import sys
 
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+_INT_MAX = 2**31 - 1  # mallopt takes a C int: a larger value must not wrap (1 << 40 wraps to 0)
 
 
 def tune_allocator() -> bool:
@@ -14,14 +15,29 @@ def tune_allocator() -> bool:
 
     PyTorch's CPU allocator gets every large tensor from ``malloc``, which glibc serves with a fresh
     ``mmap`` above 32 MiB: each new activation then pays a page fault per 4 KiB on first touch,
-    which costs more than the arithmetic in a training step of these networks. Called by the
-    ``pointenet`` command (not on import); set ``POINTENET_NO_MALLOPT=1`` to skip. Returns whether
-    the setting was applied.
+    which costs more than the arithmetic in a training step of these networks. Here no block is
+    ``mmap``-ed and the top of the heap is trimmed only past 2 GiB free (``M_TRIM_THRESHOLD``);
+    a trim threshold of 0 would give every freed top block back and fault it in again.
+
+    Called by the ``pointenet`` command (not on import); set ``POINTENET_NO_MALLOPT=1`` to skip.
+    Returns whether the setting was applied.
     """
     if os.environ.get("POINTENET_NO_MALLOPT") or not sys.platform.startswith("linux"):
         return False
     try:
-        libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.mallopt(_M_MMAP_MAX, 0)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, 1 << 40))
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):
         return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    applied = bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, _INT_MAX))
+    _setting["allocator"] = "tuned" if applied else _setting["allocator"]
+    return applied
+
+
+def allocator_setting() -> str:
+    """This process's allocator, for benchmark reports: ``"tuned"`` once :func:`tune_allocator`
+    has applied its setting (the ``pointenet`` command does), else ``"default"``."""
+    return _setting["allocator"]
+
+
+_setting = {"allocator": "default"}
