@@ -45,6 +45,17 @@ def relu_grad(grad: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None = No
     return torch.ops.aten.threshold_backward.grad_input(grad, x, 0, grad_input=out)
 
 
+def column_sum(x: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
+    """Sum over the rows of ``x [M, C]`` (of ``x * y`` if ``y`` is given): ``[C]``.
+
+    As a matrix-vector product ``1^T x``: right after an op that wrote ``x`` on several threads,
+    ``sum(0)`` reads it in another split across the cores and ran at half the speed (1 MiB
+    blocks: 80 vs 30 us on this machine's two cores)."""
+    if y is not None:
+        x = x * y
+    return x.new_ones(x.shape[0]) @ x
+
+
 def _block_stats(blocks: Iterable[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Column sums, sums of squared deviations from the column means, and row count of the row
     blocks ``[m, C]`` of one tensor, in one pass: each block's own statistics (in cache), merged
@@ -52,10 +63,10 @@ def _block_stats(blocks: Iterable[torch.Tensor]) -> tuple[torch.Tensor, torch.Te
     ``|mean| >> std``."""
     sums, squares, counts = [], [], []
     for blk in blocks:
-        m, bsum = blk.shape[0], blk.sum(0)
+        m, bsum = blk.shape[0], column_sum(blk)
         dev = blk - bsum / m
         sums.append(bsum)
-        squares.append(dev.mul_(dev).sum(0))
+        squares.append(column_sum(dev.mul_(dev)))
         counts.append(m)
     sums, n = torch.stack(sums), sum(counts)
     total = sums.sum(0)
@@ -122,8 +133,8 @@ def bn_train_backward(grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor, mean
     for s in chunks:  # the masked gradient goes to dx's rows first, then is overwritten there
         blk = slice(s, s + chunks.step)
         g = relu_grad(grad[blk], y[blk], out=dx[blk]) if relu else grad[blk]
-        gsum += g.sum(0)
-        gx += (g * x[blk]).sum(0)
+        gsum += column_sum(g)
+        gx += column_sum(g, x[blk])
     dweight, dbias, a, b, c = _backward_coefficients(gsum, gx, mean, invstd, weight, M, sync)
     for s in chunks:
         blk = slice(s, s + chunks.step)

@@ -11,8 +11,8 @@ from torch import nn
 from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_factors,
                    pose_table)
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats,
-                     batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, folded, fused_training,
-                     in_place_eval, relu_grad, synced, update_running_stats)
+                     batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, column_sum, folded,
+                     fused_training, in_place_eval, relu_grad, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -121,8 +121,8 @@ class _ResidualPoolTrain(torch.autograd.Function):
         gsum, gx = torch.zeros_like(mean2), torch.zeros_like(mean2)
         for b in ctx.blocks:  # d loss / d (BN2 output + x), the residual's gradient, into dx
             g = _pool_block_grad(grad[b], torch.addcmul(shift2, h2[b], scale2).add_(x[b]), peak[b], dx[b])
-            gsum += g.sum((0, 1))
-            gx += (g * h2[b]).sum((0, 1))
+            gsum += column_sum(g.view(-1, D))
+            gx += column_sum(g.view(-1, D), h2[b].view(-1, D))
         dg2, dbeta2, a, bb, c = _backward_coefficients(gsum, gx, mean2, inv2, g2, ctx.M[1], ctx.sync[1])
         for b in ctx.blocks:
             torch.addcmul(c, dx[b], a, out=dh2[b]).addcmul_(h2[b], bb)
@@ -200,8 +200,8 @@ class _SpatialEncodingTrain(torch.autograd.Function):
         for b in ctx.blocks:
             u = ctx.summed(b)
             g = masked(b, u)
-            gsum += g.sum((0, 1))
-            gx += (g * u).sum((0, 1))
+            gsum += column_sum(g.view(-1, D))
+            gx += column_sum(g.view(-1, D), u.view(-1, D))
         dweight, dbias, a, bb, c = _backward_coefficients(gsum, gx, mean, invstd, weight, ctx.M, ctx.sync)
         dproj, dctr = torch.zeros_like(proj), torch.empty_like(ctr)
         for b in ctx.blocks:
