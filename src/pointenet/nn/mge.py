@@ -170,10 +170,9 @@ class _SpatialEncodingTrain(torch.autograd.Function):
         D = proj.shape[1]
         step = block_rows(proj.element_size() * K * D)
         blocks = [slice(s, s + step) for s in range(0, R, step)]
-        table, pairs = _pair_table(proj, ctr, rows)
 
         def summed(blk):  # proj_j + ctr_c for the centres in blk: [m, K, D], in cache
-            return _pair_sums(table, pairs[blk]).view(-1, K, D)
+            return proj.index_select(0, rows[blk].reshape(-1)).view(-1, K, D).add_(ctr[blk].unsqueeze(1))
         total, sumsq, M = _block_stats(summed(b).view(-1, D) for b in blocks)
         mean, var, invstd, M = _batch_stats(total, sumsq, M, eps, sync)
         scale = weight * invstd
@@ -211,22 +210,6 @@ class _SpatialEncodingTrain(torch.autograd.Function):
             dproj.index_add_(0, rows[b].reshape(-1), du.view(-1, D))
             torch.sum(du, 1, out=dctr[b])
         return dproj, dctr, None, None, dweight, dbias, None, None
-
-
-def _pair_table(proj: torch.Tensor, ctr: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Operands of :func:`_pair_sums` for ``proj_j + ctr_c``: the table ``[P + R, D]`` of both
-    and the pairs ``[R, K, 2]`` (row of neighbour ``j`` in ``proj``, row ``P + c`` of its centre).
-    Shapes: proj ``[P, D]``, ctr ``[R, D]``, rows ``[R, K]``."""
-    R, K = rows.shape
-    centre = torch.arange(proj.shape[0], proj.shape[0] + R, device=rows.device)
-    return torch.cat([proj, ctr]), torch.stack([rows, centre.unsqueeze(1).expand(R, K)], -1)
-
-
-def _pair_sums(table: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
-    """``table[i] + table[j]`` for every pair ``(i, j)`` of ``pairs [..., 2]``: ``[n, D]`` rows, in
-    order. One ``embedding_bag`` sum reads each row once and writes the result once, half the
-    time of a gather followed by an add (the same float sum)."""
-    return nn.functional.embedding_bag(pairs.reshape(-1, 2), table, mode="sum")
 
 
 def _flat_rows(nbr_idx: torch.Tensor, N: int) -> torch.Tensor:
@@ -354,15 +337,14 @@ class SpatialEncoding(nn.Module):
             yield encode_train(proj, ctr, rows, self._weights(kind, src, factors, rows), bn)
             return
         fused = in_place_eval(bn.training)
-        table, pairs = _pair_table(proj, ctr, rows) if fused else (None, None)
         step = block_rows or rows.shape[0]
         for s in range(0, rows.shape[0], step):
             blk = slice(s, s + step)
-            if fused:
-                f = _pair_sums(table, pairs[blk]).view(-1, K, D).relu_()
+            f = gather(proj.unsqueeze(0), rows[blk].reshape(1, -1)).view(-1, K, D)
+            if bn.training:
+                f = batch_norm_rows((f + ctr[blk, None]).reshape(-1, D), bn, relu=True).view(-1, K, D)
             else:
-                f = gather(proj.unsqueeze(0), rows[blk].reshape(1, -1)).view(-1, K, D) + ctr[blk, None]
-                f = batch_norm_rows(f.view(-1, D), bn, relu=True).view(-1, K, D) if bn.training else f.relu()
+                f = f.add_(ctr[blk, None]).relu_() if fused else (f + ctr[blk, None]).relu()
             w = self._block_weights(kind, src, factors, rows, blk, fused)
             if w is None:
                 f = f if shift is None else f.add_(shift)
