@@ -8,7 +8,10 @@ import multiprocessing as mp
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("bench", help="time a preset against the literal reference implementation")
+    p = sub.add_parser("bench", help="time a preset against the literal reference implementation",
+                       epilog="Both models run under the allocator setting of the pointenet command (glibc "
+                              "mallopt, see engine.runtime.tune_allocator); POINTENET_NO_MALLOPT=1 times them "
+                              "under glibc's default instead. The JSON says which ('allocator').")
     p.add_argument("--preset", default="modelnet40", help="a classification or part-segmentation preset (default modelnet40)")
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--repeat", type=int, default=5, help="timed runs per figure (medians are reported)")
