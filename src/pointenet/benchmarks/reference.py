@@ -84,7 +84,7 @@ class Res(nn.Module):
         self.net2 = conv_bn(hidden, c, dims, bias, act=False)
 
     def forward(self, x):
-        return torch.relu(self.net2(self.net1(x)) + x)
+        return torch.relu_(self.net2(self.net1(x)) + x)  # in place on the sum, as released
 
 
 class RefMLGA(nn.Module):
@@ -117,7 +117,8 @@ class RefMLGA(nn.Module):
         knn_x = torch.cat([knn_x, lc_x.reshape(B, G, 1, -1).repeat(1, 1, K, 1)], dim=-1)
         knn_x = self.linear1(knn_x.permute(0, 3, 1, 2).reshape(B, -1, G * K)).reshape(B, -1, G, K)
         pe = pose_geo(rel.permute(0, 3, 1, 2), cfg.out_dim, cfg.alpha, cfg.beta)
-        x = (knn_x + pe) * pe
+        x = knn_x + pe
+        x *= pe  # in place, as released
         x = self.linear2(x)
         x = x.max(-1)[0] + x.mean(-1)  # [B, D, G]
         if self.surface:
