@@ -159,7 +159,9 @@ def test_allocator_settings_fit_a_c_int(monkeypatch):
                 calls.append((param, value))
                 return 1
     monkeypatch.delenv("POINTENET_NO_MALLOPT", raising=False)
+    monkeypatch.setitem(runtime._setting, "allocator", "default")  # restored afterwards
     monkeypatch.setattr(runtime.sys, "platform", "linux")
     monkeypatch.setattr(runtime.ctypes, "CDLL", lambda name: FakeLibc)
     assert runtime.tune_allocator()
     assert calls == [(-4, 0), (-1, 2**31 - 1)]  # M_MMAP_MAX = 0, M_TRIM_THRESHOLD = INT_MAX
+    assert runtime.allocator_setting() == "tuned"
