@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from ..nn import MGE, LinearBN, ResidualBlock, max_mean_pool
-from ..nn.layers import in_place_eval
+from ..nn.layers import in_place_eval, residual_chain_
 from ..ops import three_nn_interpolate
 from .inputs import check_input, feature_channels, input_features
 from .registry import register_model
@@ -74,9 +74,7 @@ class FeaturePropagation(nn.Module):
         f = self.fuse(torch.cat([skip, up], -1))
         if not in_place_eval(self.training):
             return self.refine(f)
-        x = f.view(-1, f.shape[-1])  # eval: the residual sums in place on the fused features
-        for block in self.refine:
-            x = block.accumulate_(x).relu_()
+        residual_chain_(self.refine, f.view(-1, f.shape[-1]))  # eval: residual sums in place
         return f
 
 

@@ -91,6 +91,17 @@ def _batch_stats(total: torch.Tensor, sumsq: torch.Tensor, M: int, eps: float, s
     return mean, var, torch.rsqrt(var + eps), M
 
 
+def _grad_stats(pairs: Iterable[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``gsum = sum(g)`` and ``gx = sum(g * x)`` over the rows of the row blocks ``(g, x)``
+    (``[m, C]`` each, computed block by block in cache by the caller's generator): the inputs of
+    :func:`_backward_coefficients`."""
+    gsum = gx = None
+    for g, x in pairs:
+        s, t = column_sum(g), column_sum(g, x)
+        gsum, gx = (s, t) if gsum is None else (gsum.add_(s), gx.add_(t))
+    return gsum, gx
+
+
 def _backward_coefficients(gsum, gx, mean, invstd, weight, M, sync):
     """Batch-norm backward from ``gsum = sum(g)`` and ``gx = sum(g * x)`` over the rows: parameter
     gradients (this rank's share; DDP averages them) and ``a, b, c`` with ``dx = c + g a + x b``."""
@@ -129,15 +140,11 @@ def bn_train_backward(grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor, mean
     block by block in cache: ``(dx [M, C], dweight, dbias)``; ``out`` may be ``grad`` itself."""
     chunks = _row_chunks(x)
     dx = torch.empty_like(x) if out is None else out
-    gsum, gx = torch.zeros_like(mean), torch.zeros_like(mean)
-    for s in chunks:  # the masked gradient goes to dx's rows first, then is overwritten there
-        blk = slice(s, s + chunks.step)
-        g = relu_grad(grad[blk], y[blk], out=dx[blk]) if relu else grad[blk]
-        gsum += column_sum(g)
-        gx += column_sum(g, x[blk])
+    blocks = [slice(s, s + chunks.step) for s in chunks]
+    # the masked gradient goes to dx's rows first, then is overwritten there
+    gsum, gx = _grad_stats((relu_grad(grad[b], y[b], out=dx[b]) if relu else grad[b], x[b]) for b in blocks)
     dweight, dbias, a, b, c = _backward_coefficients(gsum, gx, mean, invstd, weight, M, sync)
-    for s in chunks:
-        blk = slice(s, s + chunks.step)
+    for blk in blocks:
         torch.addcmul(c, dx[blk] if relu else grad[blk], a, out=dx[blk]).addcmul_(x[blk], b)
     return dx, dweight, dbias
 
@@ -307,3 +314,12 @@ class ResidualBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.branch(x)
         return y.add_(x).relu_() if not torch.is_grad_enabled() else (y + x).relu_()
+
+
+def residual_chain_(blocks: Iterable[ResidualBlock], x: torch.Tensor, shifted: bool = False) -> torch.Tensor:
+    """``blocks`` applied in sequence over ``x [M, dim]`` in place (eval, no gradients), each by
+    :meth:`ResidualBlock.accumulate_` and its final ReLU; ``shifted``: ``x`` already holds the
+    first block's :meth:`~ResidualBlock.outer_bias`. Returns ``x``."""
+    for i, block in enumerate(blocks):
+        block.accumulate_(x, shifted=shifted and i == 0).relu_()
+    return x

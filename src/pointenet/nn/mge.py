@@ -10,9 +10,9 @@ from torch import nn
 
 from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_factors,
                    pose_table)
-from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats,
-                     batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, column_sum, folded,
-                     fused_training, in_place_eval, relu_grad, synced, update_running_stats)
+from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats, _grad_stats,
+                     batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, folded, fused_training,
+                     in_place_eval, relu_grad, residual_chain_, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -118,11 +118,10 @@ class _ResidualPoolTrain(torch.autograd.Function):
         x, w1, h1, y1, mean1, inv1, g1, w2, h2, peak, mean2, inv2, g2, scale2, shift2 = ctx.saved_tensors
         D = x.shape[-1]
         dx, dh2 = torch.empty_like(x), torch.empty_like(h2)
-        gsum, gx = torch.zeros_like(mean2), torch.zeros_like(mean2)
-        for b in ctx.blocks:  # d loss / d (BN2 output + x), the residual's gradient, into dx
-            g = _pool_block_grad(grad[b], torch.addcmul(shift2, h2[b], scale2).add_(x[b]), peak[b], dx[b])
-            gsum += column_sum(g.view(-1, D))
-            gx += column_sum(g.view(-1, D), h2[b].view(-1, D))
+        # d loss / d (BN2 output + x), the residual's gradient, into dx
+        gsum, gx = _grad_stats((_pool_block_grad(grad[b], torch.addcmul(shift2, h2[b], scale2).add_(x[b]),
+                                                 peak[b], dx[b]).view(-1, D), h2[b].view(-1, D))
+                               for b in ctx.blocks)
         dg2, dbeta2, a, bb, c = _backward_coefficients(gsum, gx, mean2, inv2, g2, ctx.M[1], ctx.sync[1])
         for b in ctx.blocks:
             torch.addcmul(c, dx[b], a, out=dh2[b]).addcmul_(h2[b], bb)
@@ -196,12 +195,11 @@ class _SpatialEncodingTrain(torch.autograd.Function):
         def masked(b, u):  # d out / d BN-output, in cache
             g = grad[b] if w is None else grad[b] * w[b]
             return relu_grad(g, torch.addcmul(shift, u, scale))
-        gsum, gx = torch.zeros_like(mean), torch.zeros_like(mean)
-        for b in ctx.blocks:
-            u = ctx.summed(b)
-            g = masked(b, u)
-            gsum += column_sum(g.view(-1, D))
-            gx += column_sum(g.view(-1, D), u.view(-1, D))
+        def pairs():  # (d out / d BN-input, BN input) per block, in cache
+            for b in ctx.blocks:
+                u = ctx.summed(b)
+                yield masked(b, u).view(-1, D), u.view(-1, D)
+        gsum, gx = _grad_stats(pairs())
         dweight, dbias, a, bb, c = _backward_coefficients(gsum, gx, mean, invstd, weight, ctx.M, ctx.sync)
         dproj, dctr = torch.zeros_like(proj), torch.empty_like(ctr)
         for b in ctx.blocks:
@@ -485,9 +483,7 @@ class MLGA(nn.Module):
     def _pool_(self, f: torch.Tensor) -> torch.Tensor:
         """:meth:`_pool` in eval mode without gradients, overwriting ``f [m, K, D]``, which holds
         the encodings plus the first block's outer bias (:meth:`ResidualBlock.accumulate_`)."""
-        x = f.view(-1, f.shape[-1])
-        for i, block in enumerate(self.blocks):
-            x = block.accumulate_(x, shifted=i == 0).relu_()
+        residual_chain_(self.blocks, f.view(-1, f.shape[-1]), shifted=True)
         return max_mean_pool(f)
 
     def _in_place(self) -> bool:
