@@ -95,9 +95,12 @@ class _ResidualPoolTrain(torch.autograd.Function):
     @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
     def forward(ctx, x, w1, b1, g1, beta1, w2, b2, g2, beta2, eps, sync):
         R, K, D = x.shape
-        h1 = nn.functional.linear(x.view(-1, D), w1, b1)
+        # the biases before batch norm with batch statistics cancel in its output: the products
+        # run without them (``addmm`` with a bias first copies it into the output, a pass of its
+        # own, 2x the product's time on these narrow shapes) and only the means record them
+        h1 = x.view(-1, D) @ w1.T
         y1, mean1, var1, inv1, M = bn_train_forward(h1, g1, beta1, eps[0], True, sync[0])
-        h2 = nn.functional.linear(y1, w2, b2).view(R, K, D)
+        h2 = (y1 @ w2.T).view(R, K, D)
         step = block_rows(h2.element_size() * K * D)
         blocks = [slice(s, s + step) for s in range(0, R, step)]
         total, sumsq, M2 = _block_stats(h2[b].view(-1, D) for b in blocks)
@@ -109,6 +112,7 @@ class _ResidualPoolTrain(torch.autograd.Function):
             _pool_block(torch.addcmul(shift2, h2[b], scale2).add_(x[b]).relu_(), out[b], peak[b])
         ctx.save_for_backward(x, w1, h1, y1, mean1, inv1, g1, w2, h2, peak, mean2, inv2, g2, scale2, shift2)
         ctx.blocks, ctx.M, ctx.sync, ctx.bias = blocks, (M, M2), sync, (b1 is not None, b2 is not None)
+        mean1, mean2 = (m if b is None else m + b for m, b in ((mean1, b1), (mean2, b2)))
         ctx.mark_non_differentiable(mean1, var1, mean2, var2)
         return out, mean1, var1, M, mean2, var2, M2
 
