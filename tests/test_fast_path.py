@@ -165,6 +165,47 @@ def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weight
                                                  bn.weight, bn.bias, 1e-5, False)[0], (proj, ctr))
 
 
+def _pairs(g, cancel):
+    """Projections of 2 x 40 points and 2 x 9 centres with 5 neighbours each (flat rows). With
+    ``cancel`` the points come in groups of 5 with projections equal up to 1e-3, each centre's
+    neighbours are one group, and its projection is minus the group's: ``u`` of order 1e-3."""
+    from pointenet.nn.mge import _flat_rows
+    idx = torch.randint(0, 40, (2, 9, 5), generator=g)
+    proj = torch.randn(80, 4, generator=g) * 3 + 5
+    ctr = torch.randn(18, 4, generator=g) - 2
+    if cancel:
+        idx = (torch.arange(9).view(1, 9, 1) % 8 * 5 + torch.arange(5)).expand(2, 9, 5)
+        proj = proj[:16].repeat_interleave(5, 0) + 1e-3 * torch.randn(80, 4, generator=g)
+    rows = _flat_rows(idx, 40)
+    if cancel:
+        ctr = -proj[rows[:, 0]] + 1e-3 * torch.randn(18, 4, generator=g)
+    return proj, ctr, rows
+
+
+def test_pair_statistics_equal_those_of_the_formed_pairs():
+    """Eq. 4's batch statistics from per-centre neighbour sums (float32) against the pairs formed in
+    float64; where the sum cancels (the projections nearly ``f_j - f_c``) the shortcut declines and
+    the fused function takes the formed pairs' statistics instead."""
+    from pointenet.nn.mge import _pair_stats, encode_train
+    g = torch.Generator().manual_seed(0)
+    for cancel in (False, True):
+        proj, ctr, rows = _pairs(g, cancel)
+        u = (proj.double()[rows] + ctr.double().unsqueeze(1)).reshape(-1, 4)
+        var = u.var(0, unbiased=False)
+        stats = _pair_stats(proj, ctr, rows)
+        if cancel:
+            assert stats is None
+        else:
+            total, M2, n = stats
+            assert n == 90
+            assert torch.allclose(total.double(), u.sum(0), rtol=1e-6)
+            assert torch.allclose(M2.double() / n, var, rtol=1e-5)
+        bn = torch.nn.BatchNorm1d(4, momentum=1.0)
+        encode_train(proj.requires_grad_(), ctr.requires_grad_(), rows, None, bn)
+        assert torch.allclose(bn.running_mean.double(), u.mean(0), rtol=1e-5, atol=1e-6)
+        assert torch.allclose(bn.running_var.double(), var * 90 / 89, rtol=1e-3 if cancel else 1e-5)
+
+
 @pytest.mark.parametrize("shifted", [False, True])
 def test_residual_accumulate_in_place_equals_block(shifted):
     """``accumulate_`` (bias moved into the input, outer product accumulated in place) against

@@ -153,6 +153,34 @@ def residual_pool_train(block: ResidualBlock, x: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _pair_stats(proj: torch.Tensor, ctr: torch.Tensor, rows: torch.Tensor, rtol: float = 1e-2):
+    """Column sums and sums of squared deviations of ``u = proj_j + ctr_c`` over every pair
+    (centre ``c``, neighbour ``j``) without forming the pairs: ``(total [D], M2 [D], R K)``, or
+    None where the shortcut would lose digits.
+
+    With ``a = proj - mean(proj)``, ``b = ctr - mean(ctr)`` and each centre's neighbour sums
+    ``S_c = sum_j a_j``, ``T_c = sum_j a_j^2`` (one ``embedding_bag`` over ``[a, a^2]``, read
+    only), ``sum (a_j + b_c)^2 = sum_c (T_c + 2 b_c S_c + K b_c^2)``, combined in float64. That
+    sum has cancelled when ``M2`` is small next to ``sum T + K sum b^2`` (``a`` and ``b`` opposed:
+    the linear computing nearly ``f_j - f_c``); below ``rtol`` of it the caller takes the exact
+    statistics of the formed pairs instead.
+
+    Shapes: proj ``[P, D]``, ctr ``[R, D]``, rows ``[R, K]`` (indices into ``proj``).
+    """
+    R, K = rows.shape
+    n, D = R * K, proj.shape[1]
+    shift_a, shift_b = proj.mean(0), ctr.mean(0)
+    a, b = proj - shift_a, (ctr - shift_b).double()
+    S, T = nn.functional.embedding_bag(rows, torch.cat([a, a * a], 1), mode="sum").double().split(D, 1)
+    total = S.sum(0) + K * b.sum(0)
+    terms = T.sum(0) + K * b.square().sum(0)
+    M2 = terms + 2 * (b * S).sum(0) - total.square() / n
+    if bool((M2 < rtol * terms).any()):
+        return None
+    total = total + n * (shift_a + shift_b).double()
+    return total.to(proj.dtype), M2.to(proj.dtype), n
+
+
 class _SpatialEncodingTrain(torch.autograd.Function):
     """Training path of eq. 4: ``(relu(BN(proj_j + ctr_c)) + w) * w`` for every neighbour ``j`` of
     every centre ``c``, batch statistics over all neighbours.
@@ -176,7 +204,8 @@ class _SpatialEncodingTrain(torch.autograd.Function):
 
         def summed(blk):  # proj_j + ctr_c for the centres in blk: [m, K, D], in cache
             return proj.index_select(0, rows[blk].reshape(-1)).view(-1, K, D).add_(ctr[blk].unsqueeze(1))
-        total, sumsq, M = _block_stats(summed(b).view(-1, D) for b in blocks)
+        stats = _pair_stats(proj, ctr, rows)
+        total, sumsq, M = stats if stats is not None else _block_stats(summed(b).view(-1, D) for b in blocks)
         mean, var, invstd, M = _batch_stats(total, sumsq, M, eps, sync)
         scale = weight * invstd
         shift = bias - mean * scale
