@@ -129,10 +129,14 @@ def test_residual_relu_pool_matches_autograd_composition(monkeypatch):
     assert torch.autograd.gradcheck(residual_max_mean_pool, (y, x))
 
 
+@pytest.mark.parametrize("paired", [True, False])
 @pytest.mark.parametrize("weighted", [True, False])
-def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weighted):
+def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weighted, paired):
     """Eq. 4 in training mode (gather, centre sum, batch norm, ReLU, PosE weighting) against the
-    same steps by autograd: output, gradients of the projections and BN parameters, running stats."""
+    same steps by autograd: output, gradients of the projections and BN parameters, running stats;
+    with the statistics from neighbour sums and the one-sweep backward (``paired``) and with the
+    formed pairs' statistics and the two-sweep backward."""
+    from pointenet.nn import mge
     from pointenet.nn.mge import _flat_rows, _SpatialEncodingTrain, encode_train
     from pointenet.ops import gather
     B, N, G, K, D = 2, 50, 13, 7, 6
@@ -149,6 +153,10 @@ def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weight
     bn_ref.load_state_dict(bn.state_dict())
     rows = _flat_rows(idx, N)
     flat_w = None if w is None else w.reshape(-1, K, D)
+    if paired:
+        assert mge._pair_stats(proj.reshape(-1, D), ctr.reshape(-1, D), rows) is not None
+    else:
+        monkeypatch.setattr(mge, "_pair_stats", lambda *args, **kw: None)
     out = encode_train(proj.reshape(-1, D), ctr.reshape(-1, D), rows, flat_w, bn).view(B, G, K, D)
     u = gather(proj, idx) + ctr.unsqueeze(-2)
     ref = bn_ref(u.reshape(-1, D)).reshape(u.shape).relu()

@@ -11,8 +11,8 @@ from torch import nn
 from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_factors,
                    pose_table)
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats, _grad_stats,
-                     batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, folded, fused_training,
-                     in_place_eval, relu_grad, residual_chain_, synced, update_running_stats)
+                     batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, column_sum, folded,
+                     fused_training, in_place_eval, relu_grad, residual_chain_, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -215,7 +215,7 @@ class _SpatialEncodingTrain(torch.autograd.Function):
             if w is not None:
                 y.add_(w[b]).mul_(w[b])
         ctx.save_for_backward(proj, ctr, rows, w, mean, invstd, weight, scale, shift)
-        ctx.summed, ctx.blocks, ctx.M, ctx.sync = summed, blocks, M, sync
+        ctx.summed, ctx.blocks, ctx.M, ctx.sync, ctx.paired = summed, blocks, M, sync, stats is not None
         ctx.mark_non_differentiable(mean, var)
         return out, mean, var, M
 
@@ -228,6 +228,8 @@ class _SpatialEncodingTrain(torch.autograd.Function):
         def masked(b, u):  # d out / d BN-output, in cache
             g = grad[b] if w is None else grad[b] * w[b]
             return relu_grad(g, torch.addcmul(shift, u, scale))
+        if ctx.paired:
+            return _SpatialEncodingTrain._one_sweep(ctx, proj, ctr, rows, masked, mean, invstd, weight)
         def pairs():  # (d out / d BN-input, BN input) per block, in cache
             for b in ctx.blocks:
                 u = ctx.summed(b)
@@ -240,6 +242,32 @@ class _SpatialEncodingTrain(torch.autograd.Function):
             du = torch.addcmul(c, masked(b, u), a).addcmul_(u, bb)
             dproj.index_add_(0, rows[b].reshape(-1), du.view(-1, D))
             torch.sum(du, 1, out=dctr[b])
+        return dproj, dctr, None, None, dweight, dbias, None, None
+
+    @staticmethod
+    def _one_sweep(ctx, proj, ctr, rows, masked, mean, invstd, weight):
+        """The backward in one sweep (where the forward's :func:`_pair_stats` held, so ``proj`` and
+        ``ctr`` do not cancel): the input gradient ``du = c + a m + b u`` is affine in the masked
+        gradient ``m`` and ``u = proj_j + ctr_c``, so its sums per point (``dproj``) and per centre
+        (``dctr``) follow from those of ``m`` and ``u``, and so do ``sum(m)`` and
+        ``sum(m u) = sum_c ctr_c M_c + sum_p proj_p M_p``; the sweep makes each block's ``u`` and
+        ``m`` once and reduces them, instead of once for the statistics and again for ``du``."""
+        K, D = rows.shape[1], proj.shape[1]
+        Mp, Up = torch.zeros_like(proj), torch.zeros_like(proj)  # sums of m and u per point
+        Mc, Uc = torch.empty_like(ctr), torch.empty_like(ctr)  # and per centre
+        for b in ctx.blocks:
+            idx = rows[b].reshape(-1)
+            u = ctx.summed(b)
+            m = masked(b, u)
+            torch.sum(m, 1, out=Mc[b])
+            torch.sum(u, 1, out=Uc[b])
+            Mp.index_add_(0, idx, m.view(-1, D))
+            Up.index_add_(0, idx, u.view(-1, D))
+        gsum, gx = column_sum(Mc), column_sum(ctr, Mc).add_(column_sum(proj, Mp))
+        dweight, dbias, a, bb, c = _backward_coefficients(gsum, gx, mean, invstd, weight, ctx.M, ctx.sync)
+        count = torch.bincount(rows.reshape(-1), minlength=proj.shape[0]).to(proj.dtype).unsqueeze(1)
+        dproj = torch.addcmul(Up.mul_(bb), Mp, a).addcmul_(count, c)
+        dctr = torch.addcmul(Uc.mul_(bb), Mc, a).add_(c, alpha=K)
         return dproj, dctr, None, None, dweight, dbias, None, None
 
 
