@@ -43,7 +43,7 @@ def _pool_block_grad(grad: torch.Tensor, z: torch.Tensor, peak: torch.Tensor, ou
     ``torch.amax``'s own backward does), masked by the ReLU."""
     g = grad.unsqueeze(1)
     top = torch.eq(z, peak.unsqueeze(1), out=out)
-    top.mul_(g / top.sum(1, keepdim=True).clamp_min_(1)).add_(g / z.shape[1])
+    torch.addcmul(g / z.shape[1], top, g / top.sum(1, keepdim=True).clamp_min_(1), out=top)
     return relu_grad(top, z, out=out)
 
 
