@@ -188,7 +188,10 @@ class _SpatialEncodingTrain(torch.autograd.Function):
     The gathered, summed and normalised neighbourhood tensors are never stored: each block of
     centres is gathered from the (small) per-point projections, summed, normalised and weighted
     in cache, in forward and again in backward, whose gradient is scattered back to the points
-    block by block. Only the output is written (the input ``w`` is read).
+    block by block. Only the output is written (the input ``w`` is read). The batch statistics
+    come from per-centre neighbour sums (:func:`_pair_stats`), and then the backward needs one
+    sweep (:meth:`_one_sweep`); where those sums would cancel, from the formed pairs, and then
+    the backward takes two (statistics, then gradients).
 
     Shapes: proj ``[P, D]`` (all points, flat), ctr ``[R, D]`` (all centres, flat), rows
     ``[R, K]`` (flat point index of each neighbour), w ``[R, K, D]`` or None -> ``[R, K, D]``.
