@@ -259,6 +259,22 @@ def test_residual_pool_train_matches_autograd_composition(monkeypatch):
         assert torch.allclose(p.double(), q.double(), rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("onednn", [True, False])
+def test_product_equals_float64_matmul(monkeypatch, onednn):
+    """``layers.product`` (oneDNN's fp32 matmul where available, else ``mm``) against the float64
+    product, for a contiguous and a transposed weight, as the fused training functions call it."""
+    monkeypatch.setattr(layers, "ONEDNN_PRODUCTS", onednn and layers.ONEDNN_PRODUCTS)
+    g = torch.Generator().manual_seed(5)
+    x, w = torch.randn(3001, 72, generator=g), torch.randn(36, 72, generator=g)
+    for weight in (w, w.T.contiguous().T):
+        exact = x.double() @ weight.double().T
+        got = layers.product(x, weight)
+        assert got.shape == (3001, 36) and got.dtype == torch.float32
+        assert float((got - exact).abs().max() / exact.abs().max()) < 1e-5
+    wide = torch.randn(72, 36, generator=g)  # the backward's dh1 = dh2 @ w2 as product(dh2, w2.T)
+    assert torch.allclose(layers.product(x, wide.T), (x.double() @ wide.double()).float(), rtol=1e-4, atol=1e-4)
+
+
 def _calibrated_partseg():
     torch.manual_seed(0)
     model = create_model("pointenet-partseg", num_parts=9, num_categories=3, num_points=256, embed_dim=12, k=10,

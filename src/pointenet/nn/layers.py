@@ -48,12 +48,37 @@ def relu_grad(grad: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None = No
 def column_sum(x: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
     """Sum over the rows of ``x [M, C]`` (of ``x * y`` if ``y`` is given): ``[C]``.
 
-    As a matrix-vector product ``1^T x``: right after an op that wrote ``x`` on several threads,
-    ``sum(0)`` reads it in another split across the cores and ran at half the speed (1 MiB
-    blocks: 80 vs 30 us on this machine's two cores)."""
+    ``sum(0)``, whose cascade summation keeps the block statistics of rows with ``|mean| >>
+    std`` accurate. (A matrix-vector product ``1^T x`` was faster on the Intel CPU of the first
+    sessions right after a producer op, but on this project's AMD CPU it is 2x slower and its
+    BLAS sums 5x less accurately: see docs/performance.md.)"""
     if y is not None:
         x = x * y
-    return x.new_ones(x.shape[0]) @ x
+    return x.sum(0)
+
+
+def _onednn_linear_available() -> bool:
+    try:
+        return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    except (AttributeError, RuntimeError):
+        return False
+
+
+#: Whether :func:`product` may use oneDNN's fp32 matmul (``torch.ops.mkldnn._linear_pointwise``,
+#: the kernel behind PyTorch's own fused CPU linears); False makes it a plain ``mm``.
+ONEDNN_PRODUCTS = _onednn_linear_available()
+
+
+def product(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``x @ w.T`` for rows ``x [M, in]`` and a weight ``w [out, in]`` (any strides): ``[M, out]``.
+
+    On a CPU, in float32, through oneDNN's matmul where PyTorch has it: on the tall, narrow
+    products of whole neighbourhood tensors it ran 1.2-1.8x faster than ``mm`` (MKL) on this
+    project's AMD CPU (docs/performance.md); results equal to rounding. Not differentiable:
+    for use inside the fused training functions."""
+    if ONEDNN_PRODUCTS and x.device.type == "cpu" and x.dtype == torch.float32 and not tracing():
+        return torch.ops.mkldnn._linear_pointwise(x, w, None, "none", [], "")
+    return x @ w.T
 
 
 def _block_stats(blocks: Iterable[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, int]:

@@ -12,7 +12,7 @@ from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, p
                    pose_table)
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats, _grad_stats,
                      batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, column_sum, folded,
-                     fused_training, in_place_eval, relu_grad, residual_chain_, synced, update_running_stats)
+                     fused_training, product, in_place_eval, relu_grad, residual_chain_, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -98,9 +98,9 @@ class _ResidualPoolTrain(torch.autograd.Function):
         # the biases before batch norm with batch statistics cancel in its output: the products
         # run without them (``addmm`` with a bias first copies it into the output, a pass of its
         # own, 2x the product's time on these narrow shapes) and only the means record them
-        h1 = x.view(-1, D) @ w1.T
+        h1 = product(x.view(-1, D), w1)
         y1, mean1, var1, inv1, M = bn_train_forward(h1, g1, beta1, eps[0], True, sync[0])
-        h2 = (y1 @ w2.T).view(R, K, D)
+        h2 = product(y1, w2).view(R, K, D)
         step = block_rows(h2.element_size() * K * D)
         blocks = [slice(s, s + step) for s in range(0, R, step)]
         total, sumsq, M2 = _block_stats(h2[b].view(-1, D) for b in blocks)
@@ -131,7 +131,7 @@ class _ResidualPoolTrain(torch.autograd.Function):
             torch.addcmul(c, dx[b], a, out=dh2[b]).addcmul_(h2[b], bb)
         dh2 = dh2.view(-1, D)
         dw2 = dh2.T @ y1
-        dh1 = dh2 @ w2
+        dh1 = product(dh2, w2.T)
         dh1, dg1, dbeta1 = bn_train_backward(dh1, h1, y1, mean1, inv1, g1, ctx.M[0], True, ctx.sync[0], out=dh1)
         dw1 = dh1.T @ x.view(-1, D)
         dx.view(-1, D).addmm_(dh1, w1)
