@@ -12,7 +12,7 @@ from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, p
                    pose_table)
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats, _grad_stats,
                      batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, column_sum, folded,
-                     fused_training, product, in_place_eval, relu_grad, residual_chain_, synced, update_running_stats)
+                     fused_training, in_place_eval, product, relu_grad, residual_chain_, synced, update_running_stats)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
