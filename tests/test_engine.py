@@ -165,3 +165,13 @@ def test_allocator_settings_fit_a_c_int(monkeypatch):
     assert runtime.tune_allocator()
     assert calls == [(-4, 0), (-1, 2**31 - 1)]  # M_MMAP_MAX = 0, M_TRIM_THRESHOLD = INT_MAX
     assert runtime.allocator_setting() == "tuned"
+
+
+def test_cpu_description_reads_the_model_name(monkeypatch):
+    """The bench report's CPU: the first ``model name`` of a cpuinfo text, then PyTorch's
+    vector capability; the platform's processor name where cpuinfo has none."""
+    capability = torch.backends.cpu.get_cpu_capability()
+    info = "processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 7B12\n\nprocessor\t: 1\nmodel name\t: other\n"
+    assert runtime.cpu_description(info) == f"AMD EPYC 7B12 ({capability})"
+    monkeypatch.setattr("platform.processor", lambda: "x86_64-test")
+    assert runtime.cpu_description("processor\t: 0\n") == f"x86_64-test ({capability})"

@@ -327,6 +327,7 @@ def test_bench_compares_fast_and_reference_outputs(preset):
 
     res = compare(preset, batch=2, repeat=1)
     assert res["max_rel_diff"] <= 1e-4
+    assert res["allocator"] in ("tuned", "default") and res["cpu"].endswith(")")
     for key in ("speedup_infer", "speedup_infer_b1", "speedup_train", "fast_train_step_ms", "ref_latency_b2_ms"):
         assert res[key] > 0
 

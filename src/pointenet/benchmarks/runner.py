@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 import torch
 
-from ..engine.runtime import allocator_setting
+from ..engine.runtime import allocator_setting, cpu_description
 from ..models import create_model
 from .reference import reference_from
 
@@ -94,6 +94,7 @@ def compare(preset: str = "modelnet40", batch: int = 16, repeat: int = 5,
     tt = _median_times({"fast": _train_step(fast, xb), "ref": _train_step(ref, xb)}, max(3, repeat // 2))
     out: dict[str, Any] = {"preset": preset, "device": str(dev), "batch": batch, "repeat": repeat,
                            "threads": torch.get_num_threads(), "allocator": allocator_setting(),
+                           "cpu": cpu_description(),
                            "max_rel_diff": max_rel}
     for name in ("fast", "ref"):
         out[f"{name}_latency_b1_ms"] = 1000 * t1[name]

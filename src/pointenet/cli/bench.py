@@ -96,7 +96,7 @@ def run(args) -> int:
         return 0
     b = args.batch
     print(f"preset {args.preset}: {res['params']:,} parameters, {res['flops'] / 1e9:.2f} GFLOP per shape, "
-          f"{res['threads']} threads, {args.device}, {res['allocator']} allocator")
+          f"{res['threads']} threads, {args.device}, {res['allocator']} allocator, {res['cpu']}")
     rows = [("latency b1 (ms)", "latency_b1_ms"), (f"latency b{b} (ms)", f"latency_b{b}_ms"),
             ("throughput (shapes/s)", "throughput"), (f"train step b{b} (ms)", "train_step_ms")]
     print(f"{'':24}{'fast':>12}{'reference':>12}{'ratio':>8}")

@@ -41,3 +41,29 @@ def allocator_setting() -> str:
     """This process's allocator, for benchmark reports: ``"tuned"`` once :func:`tune_allocator`
     has applied its setting (the ``pointenet`` command does), else ``"default"``."""
     return _setting["allocator"]
+
+
+def cpu_description(cpuinfo: str | None = None) -> str:
+    """The CPU a benchmark ran on, for its report: the model name (``/proc/cpuinfo`` on Linux,
+    or the text given as ``cpuinfo``; else :func:`platform.processor`) and the vector
+    instruction set PyTorch's kernels use, e.g. ``"AMD EPYC (AVX2)"``. Speed-up ratios depend
+    on both (docs/performance.md: the same code gave 2.9x on an AVX-512 Intel CPU, 2.1x on this
+    project's AVX2 AMD one)."""
+    import platform
+
+    import torch
+
+    name = ""
+    if cpuinfo is None and os.path.exists("/proc/cpuinfo"):
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+                cpuinfo = f.read()
+        except OSError:
+            cpuinfo = None
+    for line in (cpuinfo or "").splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and value.strip():
+            name = value.strip()
+            break
+    name = name or platform.processor() or platform.machine() or "unknown CPU"
+    return f"{name} ({torch.backends.cpu.get_cpu_capability()})"
