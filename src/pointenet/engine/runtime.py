@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import platform
 import sys
 
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
@@ -49,18 +50,16 @@ def cpu_description(cpuinfo: str | None = None) -> str:
     instruction set PyTorch's kernels use, e.g. ``"AMD EPYC (AVX2)"``. Speed-up ratios depend
     on both (docs/performance.md: the same code gave 2.9x on an AVX-512 Intel CPU, 2.1x on this
     project's AVX2 AMD one)."""
-    import platform
-
     import torch
 
-    name = ""
-    if cpuinfo is None and os.path.exists("/proc/cpuinfo"):
+    if cpuinfo is None:
         try:
             with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
                 cpuinfo = f.read()
         except OSError:
-            cpuinfo = None
-    for line in (cpuinfo or "").splitlines():
+            cpuinfo = ""
+    name = ""
+    for line in cpuinfo.splitlines():
         key, _, value = line.partition(":")
         if key.strip() == "model name" and value.strip():
             name = value.strip()

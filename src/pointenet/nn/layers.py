@@ -57,16 +57,9 @@ def column_sum(x: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
     return x.sum(0)
 
 
-def _onednn_linear_available() -> bool:
-    try:
-        return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
-    except (AttributeError, RuntimeError):
-        return False
-
-
 #: Whether :func:`product` may use oneDNN's fp32 matmul (``torch.ops.mkldnn._linear_pointwise``,
 #: the kernel behind PyTorch's own fused CPU linears); False makes it a plain ``mm``.
-ONEDNN_PRODUCTS = _onednn_linear_available()
+ONEDNN_PRODUCTS = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 
 
 def product(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
