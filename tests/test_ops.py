@@ -161,6 +161,26 @@ def test_jacobi_eigh_matches_lapack_on_random_symmetric():
     assert torch.allclose(vecs[sep] * sign[sep], ref_vecs[sep], rtol=0, atol=1e-10)
 
 
+def test_jacobi_early_stop_equals_every_sweep(monkeypatch):
+    # covariances of noisy planes, lines and blobs (the normals' inputs), and indefinite matrices
+    from pointenet.ops import geometry
+
+    g = torch.Generator().manual_seed(3)
+    pts = torch.randn(300, 24, 3, generator=g, dtype=torch.float64) * torch.rand(300, 1, 3, generator=g, dtype=torch.float64)
+    a = torch.randn(300, 3, 3, generator=g, dtype=torch.float64)
+    m = torch.cat([geometry.local_covariance(pts), a + a.transpose(1, 2)])
+    calls = []
+    converged = geometry._converged
+    monkeypatch.setattr(geometry, "_converged", lambda *args: calls.append(1) or converged(*args))
+    vals, vecs = geometry.sym3_eigh(m)
+    assert len(calls) < geometry.JACOBI_SWEEPS - 3  # stopped before the last sweep
+    monkeypatch.setattr(geometry, "_converged", lambda *args: False)
+    full_vals, full_vecs = geometry.sym3_eigh(m)
+    assert torch.allclose(vals, full_vals, rtol=0, atol=1e-14)
+    sign = (vecs * full_vecs).sum(1, keepdim=True).sign()
+    assert torch.allclose(vecs * sign, full_vecs, rtol=0, atol=1e-12)
+
+
 def test_jacobi_eigh_degenerate_matrices():
     from pointenet.ops import sym3_eigh
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from ._checks import tracing
+
 
 def local_covariance(nbr_xyz: torch.Tensor) -> torch.Tensor:
     """Covariance of each neighbourhood, eq. 5: ``M = 1/K sum_j p_j p_j^T - p_bar p_bar^T``.
@@ -21,9 +23,25 @@ def local_covariance(nbr_xyz: torch.Tensor) -> torch.Tensor:
     return centred.transpose(-1, -2) @ centred / nbr_xyz.shape[-2]
 
 
-#: Cyclic Jacobi sweeps of :func:`sym3_eigh` (convergence is quadratic; 6 sweeps reach float64
-#: round-off on every test case).
+#: Most cyclic Jacobi sweeps of :func:`sym3_eigh` (convergence is quadratic; 6 sweeps reach
+#: float64 round-off on every test case, 4 on ModelNet neighbourhoods).
 JACOBI_SWEEPS = 6
+#: :func:`sym3_eigh` stops early once every off-diagonal entry is below this fraction of the
+#: matrix's diagonal magnitude ``|A_00| + |A_11| + |A_22|``: the rotations left would move the
+#: eigenvalues by less than float64 round-off.
+JACOBI_TOL = 1e-18
+
+
+def _converged(d: list, o: list, zero: torch.Tensor) -> bool:
+    """Whether every off-diagonal entry of every matrix is below :data:`JACOBI_TOL` of its
+    diagonal magnitude (never while tracing or exporting: the sweep count stays fixed there)."""
+    if tracing():
+        return False
+    live = [x.abs() for x in o if x is not zero]
+    if not live:
+        return True
+    scale = (d[0].abs() + d[1].abs() + d[2].abs()).mul_(JACOBI_TOL)
+    return bool((torch.stack(live).amax(0) <= scale).all())
 
 
 def sym3_eigh(m: torch.Tensor, sweeps: int = JACOBI_SWEEPS) -> tuple[torch.Tensor, torch.Tensor]:
@@ -44,8 +62,12 @@ def sym3_eigh(m: torch.Tensor, sweeps: int = JACOBI_SWEEPS) -> tuple[torch.Tenso
         (A_rp, A_rq) <- (c A_rp - s A_rq,  s A_rp + c A_rq),
         (v_p, v_q)   <- (c v_p - s v_q,  s v_p + c v_q).
 
+    From the fourth sweep on, it stops as soon as the off-diagonal is negligible everywhere
+    (:data:`JACOBI_TOL`), so most batches take four sweeps instead of ``sweeps``.
+
     Args:
         m: ``[..., 3, 3]`` symmetric matrices (only the upper triangle is read).
+        sweeps: the most sweeps to run.
 
     Returns:
         ``(eigenvalues [..., 3] ascending, eigenvectors [..., 3, 3] as columns)``.
@@ -54,7 +76,9 @@ def sym3_eigh(m: torch.Tensor, sweeps: int = JACOBI_SWEEPS) -> tuple[torch.Tenso
     o = [m[..., 1, 2], m[..., 0, 2], m[..., 0, 1]]
     one, zero = torch.ones_like(d[0]), torch.zeros_like(d[0])
     v = [torch.stack([one if i == j else zero for i in range(3)]) for j in range(3)]  # identity
-    for _ in range(sweeps):
+    for sweep in range(sweeps):
+        if sweep >= 3 and _converged(d, o, zero):
+            break
         for p, q, r in ((0, 1, 2), (0, 2, 1), (1, 2, 0)):
             apq = o[r]
             small = apq.abs() < 1e-30
