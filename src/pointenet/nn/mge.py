@@ -187,8 +187,9 @@ class _SpatialEncodingTrain(torch.autograd.Function):
 
     The gathered, summed and normalised neighbourhood tensors are never stored: each block of
     centres is gathered from the (small) per-point projections, summed, normalised and weighted
-    in cache, in forward and again in backward, whose gradient is scattered back to the points
-    block by block. Only the output is written (the input ``w`` is read). The batch statistics
+    in cache, in forward and again in backward, which writes each block's gradient once and sums
+    it per point at the end (:func:`_point_sums`). Only the output is written in forward (the
+    input ``w`` is read). The batch statistics
     come from per-centre neighbour sums (:func:`_pair_stats`), and then the backward needs one
     sweep (:meth:`_one_sweep`); where those sums would cancel, from the formed pairs, and then
     the backward takes two (statistics, then gradients).
@@ -228,9 +229,9 @@ class _SpatialEncodingTrain(torch.autograd.Function):
         proj, ctr, rows, w, mean, invstd, weight, scale, shift = ctx.saved_tensors
         D = proj.shape[1]
 
-        def masked(b, u):  # d out / d BN-output, in cache
+        def masked(b, u, out=None):  # d out / d BN-output, in cache
             g = grad[b] if w is None else grad[b] * w[b]
-            return relu_grad(g, torch.addcmul(shift, u, scale))
+            return relu_grad(g, torch.addcmul(shift, u, scale), out=out)
         if ctx.paired:
             return _SpatialEncodingTrain._one_sweep(ctx, proj, ctr, rows, masked, mean, invstd, weight)
         def pairs():  # (d out / d BN-input, BN input) per block, in cache
@@ -239,13 +240,13 @@ class _SpatialEncodingTrain(torch.autograd.Function):
                 yield masked(b, u).view(-1, D), u.view(-1, D)
         gsum, gx = _grad_stats(pairs())
         dweight, dbias, a, bb, c = _backward_coefficients(gsum, gx, mean, invstd, weight, ctx.M, ctx.sync)
-        dproj, dctr = torch.zeros_like(proj), torch.empty_like(ctr)
+        du, dctr = torch.empty_like(grad), torch.empty_like(ctr)
         for b in ctx.blocks:
             u = ctx.summed(b)
-            du = torch.addcmul(c, masked(b, u), a).addcmul_(u, bb)
-            dproj.index_add_(0, rows[b].reshape(-1), du.view(-1, D))
-            torch.sum(du, 1, out=dctr[b])
-        return dproj, dctr, None, None, dweight, dbias, None, None
+            torch.addcmul(c, masked(b, u), a, out=du[b]).addcmul_(u, bb)
+            torch.sum(du[b], 1, out=dctr[b])
+        order, offsets, _ = _pairs_by_point(rows, proj.shape[0])
+        return _point_sums(du.view(-1, D), order, offsets), dctr, None, None, dweight, dbias, None, None
 
     @staticmethod
     def _one_sweep(ctx, proj, ctr, rows, masked, mean, invstd, weight):
@@ -256,22 +257,39 @@ class _SpatialEncodingTrain(torch.autograd.Function):
         ``sum(m u) = sum_c ctr_c M_c + sum_p proj_p M_p``; the sweep makes each block's ``u`` and
         ``m`` once and reduces them, instead of once for the statistics and again for ``du``."""
         K, D = rows.shape[1], proj.shape[1]
-        Mp, Up = torch.zeros_like(proj), torch.zeros_like(proj)  # sums of m and u per point
-        Mc, Uc = torch.empty_like(ctr), torch.empty_like(ctr)  # and per centre
+        m = proj.new_empty(*rows.shape, D)
+        Mc, Uc = torch.empty_like(ctr), torch.empty_like(ctr)  # sums of m and u per centre
         for b in ctx.blocks:
-            idx = rows[b].reshape(-1)
             u = ctx.summed(b)
-            m = masked(b, u)
-            torch.sum(m, 1, out=Mc[b])
+            torch.sum(masked(b, u, out=m[b]), 1, out=Mc[b])
             torch.sum(u, 1, out=Uc[b])
-            Mp.index_add_(0, idx, m.view(-1, D))
-            Up.index_add_(0, idx, u.view(-1, D))
+        # and per point: u's from the point's count and the centres it neighbours (no pass over u)
+        order, offsets, count = _pairs_by_point(rows, proj.shape[0])
+        count = count.to(proj.dtype).unsqueeze(1)
+        Mp = _point_sums(m.view(-1, D), order, offsets)
+        Up = torch.addcmul(_point_sums(ctr, order // K, offsets), count, proj)
         gsum, gx = column_sum(Mc), column_sum(ctr, Mc).add_(column_sum(proj, Mp))
         dweight, dbias, a, bb, c = _backward_coefficients(gsum, gx, mean, invstd, weight, ctx.M, ctx.sync)
-        count = torch.bincount(rows.reshape(-1), minlength=proj.shape[0]).to(proj.dtype).unsqueeze(1)
         dproj = torch.addcmul(Up.mul_(bb), Mp, a).addcmul_(count, c)
         dctr = torch.addcmul(Uc.mul_(bb), Mc, a).add_(c, alpha=K)
         return dproj, dctr, None, None, dweight, dbias, None, None
+
+
+def _pairs_by_point(rows: torch.Tensor, P: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The pairs (centre, neighbour) of each point, for sums over them by :func:`_point_sums`:
+    the flat pair indices ``r K + k`` into ``rows [R, K]`` ordered by point ``[R K]``, each point's
+    offset into that order ``[P]``, and its pair count ``[P]`` (points in no neighbourhood: 0)."""
+    flat = rows.reshape(-1)
+    order = torch.argsort(flat.int() if P < 2**31 else flat, stable=True)  # int32 sorts ~2x faster
+    count = torch.bincount(flat, minlength=P)
+    return order, count.cumsum(0) - count, count
+
+
+def _point_sums(values: torch.Tensor, order: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """Sums per point of one row of ``values [n, D]`` per pair, ``values[order]`` in each point's
+    bag (:func:`_pairs_by_point`): ``[P, D]``. One ``embedding_bag``, a read-only gather parallel
+    over the points: 2-4x faster on a CPU than scattering the pairs with ``index_add_``."""
+    return nn.functional.embedding_bag(order, values, offsets, mode="sum")
 
 
 def _flat_rows(nbr_idx: torch.Tensor, N: int) -> torch.Tensor:
