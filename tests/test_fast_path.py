@@ -111,6 +111,22 @@ def test_batch_statistics_do_not_cancel_when_the_mean_dwarfs_the_spread(monkeypa
     assert torch.allclose((sumsq / n).double(), x.var(0, unbiased=False), rtol=1e-3)
 
 
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_column_sum_equals_float64_sum(threads):
+    """Sums by row ranges (one per thread) with a remainder, too few rows, a product, a strided
+    view: all equal to the float64 sum."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        g = torch.Generator().manual_seed(1)
+        x, y = (torch.randn(1001, 7, generator=g) * 0.01 + 1000 for _ in range(2))
+        for a, b in ((x, None), (x[:1000], None), (x[:4], None), (x[:1], None), (x, y), (x[:, ::2], None)):
+            want = (a.double() * (1 if b is None else b.double())).sum(0)
+            assert torch.allclose(layers.column_sum(a, b).double(), want, rtol=1e-6, atol=0)
+    finally:
+        torch.set_num_threads(before)
+
+
 def _pool_chunks(monkeypatch, centres, K, D, itemsize=8):
     monkeypatch.setattr(layers, "_CHUNK_BYTES", centres * K * D * itemsize)
 

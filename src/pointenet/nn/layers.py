@@ -48,13 +48,20 @@ def relu_grad(grad: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None = No
 def column_sum(x: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
     """Sum over the rows of ``x [M, C]`` (of ``x * y`` if ``y`` is given): ``[C]``.
 
-    ``sum(0)``, whose cascade summation keeps the block statistics of rows with ``|mean| >>
-    std`` accurate. (A matrix-vector product ``1^T x`` was faster on the Intel CPU of the first
-    sessions right after a producer op, but on this project's AMD CPU it is 2x slower and its
-    BLAS sums 5x less accurately: see docs/performance.md.)"""
+    On a CPU with ``T > 1`` threads, as ``T`` sums over consecutive row ranges, then their sum:
+    the blocks summed here were just written by an elementwise op that split them across the
+    threads the same way, so each thread sums the rows already in its own cache. A plain
+    ``sum(0)`` splits the work differently and first moves the block between the cores: 3-5x
+    slower on a 1 MiB block (docs/performance.md, session 8). Both are cascade sums, which keep
+    the statistics of rows with ``|mean| >> std`` accurate (unlike BLAS's ``1^T x``)."""
     if y is not None:
         x = x * y
-    return x.sum(0)
+    parts, M = torch.get_num_threads(), x.shape[0]
+    if x.device.type != "cpu" or parts < 2 or M < 2 * parts or not x.is_contiguous():
+        return x.sum(0)
+    rows = M - M % parts
+    total = x[:rows].view(parts, rows // parts, -1).sum(1).sum(0)
+    return total if rows == M else total.add_(x[rows:].sum(0))
 
 
 #: Whether :func:`product` may use oneDNN's fp32 matmul (``torch.ops.mkldnn._linear_pointwise``,
