@@ -17,16 +17,18 @@ from torch import nn
 from ..ops._checks import tracing
 
 
-_CHUNK_BYTES = 1 << 20
+#: Bytes per block of the fused training functions' block-by-block passes: 4 MiB (L3-resident;
+#: 1.07-1.09x faster steps than 1 MiB on the project's AMD CPU, docs/performance.md, session 8).
+_CHUNK_BYTES = 1 << 22
 
 
 def block_rows(row_bytes: int) -> int:
-    """Rows of ``row_bytes`` bytes each that make one in-cache block of about 1 MiB (at least 1)."""
+    """Rows of ``row_bytes`` bytes each that make one in-cache block of ``_CHUNK_BYTES`` (at least 1)."""
     return max(1, _CHUNK_BYTES // row_bytes)
 
 
 def _row_chunks(x: torch.Tensor) -> range:
-    """Row offsets of ``x [M, C]`` in blocks of about 1 MiB, so that temporaries stay in cache."""
+    """Row offsets of ``x [M, C]`` in blocks of ``_CHUNK_BYTES``, so that temporaries stay in cache."""
     return range(0, x.shape[0], max(256, block_rows(x.element_size() * x.shape[1])))
 
 
