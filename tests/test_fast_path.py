@@ -291,6 +291,19 @@ def test_product_equals_float64_matmul(monkeypatch, onednn):
     assert torch.allclose(layers.product(x, wide.T), (x.double() @ wide.double()).float(), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("rows", [4096, 4095, 64])
+def test_weight_grad_equals_float64_product(rows):
+    """``layers.weight_grad`` (grouped ``bmm`` where the rows split evenly, else ``mm``) against
+    the float64 ``g^T x``, in both of the shapes the residual-pool backward asks for."""
+    gen = torch.Generator().manual_seed(6)
+    for out_dim, in_dim in ((36, 72), (72, 36)):
+        g, x = torch.randn(rows, out_dim, generator=gen), torch.randn(rows, in_dim, generator=gen)
+        exact = g.double().T @ x.double()
+        got = layers.weight_grad(g, x)
+        assert got.shape == (out_dim, in_dim) and got.dtype == torch.float32
+        assert float((got - exact).abs().max() / exact.abs().max()) < 1e-5
+
+
 def _calibrated_partseg():
     torch.manual_seed(0)
     model = create_model("pointenet-partseg", num_parts=9, num_categories=3, num_points=256, embed_dim=12, k=10,

@@ -83,6 +83,20 @@ def product(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return x @ w.T
 
 
+def weight_grad(g: torch.Tensor, x: torch.Tensor, groups: int = 8) -> torch.Tensor:
+    """``g^T x`` for row gradients ``g [M, out]`` and inputs ``x [M, in]``: the weight gradient
+    ``[out, in]`` of ``x @ W^T``.
+
+    On a CPU in float32, as ``groups`` products over consecutive row ranges (one ``bmm``) and
+    their sum: for the tall, narrow whole-tensor products of the training functions, 1.05-1.45x
+    faster than one ``mm``, whose split of the long inner dimension is costly
+    (docs/performance.md, session 8). Not differentiable."""
+    M = g.shape[0]
+    if g.device.type != "cpu" or g.dtype != torch.float32 or M % groups or M < 256 * groups:
+        return g.T @ x
+    return torch.bmm(g.view(groups, M // groups, -1).transpose(1, 2), x.view(groups, M // groups, -1)).sum(0)
+
+
 def _block_stats(blocks: Iterable[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Column sums, sums of squared deviations from the column means, and row count of the row
     blocks ``[m, C]`` of one tensor, in one pass: each block's own statistics (in cache), merged

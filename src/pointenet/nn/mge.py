@@ -12,7 +12,8 @@ from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, p
                    pose_table)
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats, _grad_stats,
                      batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, column_sum, folded,
-                     fused_training, in_place_eval, product, relu_grad, residual_chain_, synced, update_running_stats)
+                     fused_training, in_place_eval, product, relu_grad, residual_chain_, synced, update_running_stats,
+                     weight_grad)
 from .maa import MAA, ConcatAggregation
 
 BRANCHES = ("spatial", "normal", "curvature")
@@ -130,10 +131,10 @@ class _ResidualPoolTrain(torch.autograd.Function):
         for b in ctx.blocks:
             torch.addcmul(c, dx[b], a, out=dh2[b]).addcmul_(h2[b], bb)
         dh2 = dh2.view(-1, D)
-        dw2 = dh2.T @ y1
+        dw2 = weight_grad(dh2, y1)
         dh1 = product(dh2, w2.T)
         dh1, dg1, dbeta1 = bn_train_backward(dh1, h1, y1, mean1, inv1, g1, ctx.M[0], True, ctx.sync[0], out=dh1)
-        dw1 = dh1.T @ x.view(-1, D)
+        dw1 = weight_grad(dh1, x.view(-1, D))
         dx.view(-1, D).addmm_(dh1, w1)
         # a bias followed by batch norm with batch statistics has zero gradient (the statistics
         # absorb it): exact zeros rather than sums of rounding noise
