@@ -194,12 +194,15 @@ def test_plugin_features_are_concatenated_row_aligned(frame):
 
 def test_overfits_one_simulated_frame(frame):
     """Loss falls by a wide margin and the frame's Car BEV AP_R40 (IoU 0.7) becomes high; the
-    frame is evaluated 50 times over so that its 5 cars are more than the 40 recall slots need."""
+    frame is evaluated 50 times over so that its 5 cars are more than the 40 recall slots need.
+    250 steps: after 150, one seed in four still had AP 0-67, and which one changed with the
+    summation order of the batch statistics; after 250, four seeds under two summation orders
+    all reached 83-100."""
     model = tiny()
     opt = torch.optim.Adam(model.parameters(), lr=0.01)
     batch = T.collate([frame])
     losses = []
-    for _ in range(150):
+    for _ in range(250):
         model.train()
         loss, ok, n = T.training_loss(model, batch, {"augment": []}, None)
         opt.zero_grad()

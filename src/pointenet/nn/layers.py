@@ -48,7 +48,7 @@ def relu_grad(grad: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None = No
 
 
 def column_sum(x: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
-    """Sum over the rows of ``x [M, C]`` (of ``x * y`` if ``y`` is given): ``[C]``.
+    """Sum over the rows of ``x [M, ...]`` (of ``x * y`` if ``y`` is given): ``[...]``.
 
     On a CPU with ``T > 1`` threads, as ``T`` sums over consecutive row ranges, then their sum:
     the blocks summed here were just written by an elementwise op that split them across the
@@ -62,7 +62,7 @@ def column_sum(x: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
     if x.device.type != "cpu" or parts < 2 or M < 2 * parts or not x.is_contiguous():
         return x.sum(0)
     rows = M - M % parts
-    total = x[:rows].view(parts, rows // parts, -1).sum(1).sum(0)
+    total = x[:rows].view(parts, rows // parts, *x.shape[1:]).sum(1).sum(0)
     return total if rows == M else total.add_(x[rows:].sum(0))
 
 
