@@ -18,7 +18,7 @@ from ..ops._checks import tracing
 
 
 #: Bytes per block of the fused training functions' block-by-block passes: 4 MiB (L3-resident;
-#: 1.07-1.09x faster steps than 1 MiB on the project's AMD CPU, docs/performance.md, session 8).
+#: 1.07-1.10x faster steps than 1 MiB on the project's AMD CPU, docs/performance.md, session 8).
 _CHUNK_BYTES = 1 << 22
 
 

@@ -241,7 +241,7 @@ class _SpatialEncodingTrain(torch.autograd.Function):
                 yield masked(b, u).view(-1, D), u.view(-1, D)
         gsum, gx = _grad_stats(pairs())
         dweight, dbias, a, bb, c = _backward_coefficients(gsum, gx, mean, invstd, weight, ctx.M, ctx.sync)
-        du, dctr = torch.empty_like(grad), torch.empty_like(ctr)
+        du, dctr = proj.new_empty(*rows.shape, D), torch.empty_like(ctr)
         for b in ctx.blocks:
             u = ctx.summed(b)
             torch.addcmul(c, masked(b, u), a, out=du[b]).addcmul_(u, bb)
@@ -287,9 +287,10 @@ def _pairs_by_point(rows: torch.Tensor, P: int) -> tuple[torch.Tensor, torch.Ten
 
 
 def _point_sums(values: torch.Tensor, order: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-    """Sums per point of one row of ``values [n, D]`` per pair, ``values[order]`` in each point's
-    bag (:func:`_pairs_by_point`): ``[P, D]``. One ``embedding_bag``, a read-only gather parallel
-    over the points: 2-4x faster on a CPU than scattering the pairs with ``index_add_``."""
+    """Per-point sums ``[P, D]`` of ``values [n, D]`` (a row per pair, or per centre with centre
+    indices in ``order``): each point sums the rows its bag of ``order`` lists
+    (:func:`_pairs_by_point`). One ``embedding_bag``, a read-only gather parallel over the points:
+    2-4x faster on a CPU than scattering the pairs with ``index_add_``."""
     return nn.functional.embedding_bag(order, values, offsets, mode="sum")
 
 
