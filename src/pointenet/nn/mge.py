@@ -190,10 +190,10 @@ class _SpatialEncodingTrain(torch.autograd.Function):
     centres is gathered from the (small) per-point projections, summed, normalised and weighted
     in cache, in forward and again in backward, which writes each block's gradient once and sums
     it per point at the end (:func:`_point_sums`). Only the output is written in forward (the
-    input ``w`` is read). The batch statistics
-    come from per-centre neighbour sums (:func:`_pair_stats`), and then the backward needs one
-    sweep (:meth:`_one_sweep`); where those sums would cancel, from the formed pairs, and then
-    the backward takes two (statistics, then gradients).
+    input ``w`` is read). The batch statistics come from per-centre neighbour sums
+    (:func:`_pair_stats`), and then the backward needs one sweep (:meth:`_one_sweep`); where
+    those sums would cancel, from the formed pairs, and then the backward takes two
+    (statistics, then gradients).
 
     Shapes: proj ``[P, D]`` (all points, flat), ctr ``[R, D]`` (all centres, flat), rows
     ``[R, K]`` (flat point index of each neighbour), w ``[R, K, D]`` or None -> ``[R, K, D]``.

@@ -34,9 +34,7 @@ JACOBI_TOL = 1e-18
 
 def _converged(d: list, o: list, zero: torch.Tensor) -> bool:
     """Whether every off-diagonal entry of every matrix is below :data:`JACOBI_TOL` of its
-    diagonal magnitude (never while tracing or exporting: the sweep count stays fixed there)."""
-    if tracing():
-        return False
+    diagonal magnitude."""
     live = [x.abs() for x in o if x is not zero]
     if not live:
         return True
@@ -76,8 +74,9 @@ def sym3_eigh(m: torch.Tensor, sweeps: int = JACOBI_SWEEPS) -> tuple[torch.Tenso
     o = [m[..., 1, 2], m[..., 0, 2], m[..., 0, 1]]
     one, zero = torch.ones_like(d[0]), torch.zeros_like(d[0])
     v = [torch.stack([one if i == j else zero for i in range(3)]) for j in range(3)]  # identity
+    adaptive = not tracing()  # traced or exported graphs keep the fixed sweep count
     for sweep in range(sweeps):
-        if sweep >= 3 and _converged(d, o, zero):
+        if adaptive and sweep >= 3 and _converged(d, o, zero):
             break
         for p, q, r in ((0, 1, 2), (0, 2, 1), (1, 2, 0)):
             apq = o[r]
