@@ -195,6 +195,35 @@ def test_export_matches_eager_with_another_batch_size(capsys, tiny_run, tmp_path
     assert np.abs(got - eager).max() <= 1e-4 * max(1.0, np.abs(eager).max())
 
 
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+def test_exported_modelnet40_runs_at_batch_one_and_three(tmp_path, fmt):
+    """The full-size preset (1024 points: kNN in several query blocks, FPS and stage chunks the
+    tiny model never reaches), exported at batch 2, against eager at other batch sizes."""
+    import warnings
+
+    import torch
+
+    from pointenet.cli.export import export
+    from pointenet.models import create_model
+
+    if fmt == "onnx":
+        pytest.importorskip("onnx")
+        ort = pytest.importorskip("onnxruntime")
+    torch.manual_seed(0)
+    model = create_model(preset="modelnet40").eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out = export(model, "classification", fmt, tmp_path / ("m.onnx" if fmt == "onnx" else "m.pt"))
+    run_exported = (ort.InferenceSession(str(out)).run if fmt == "onnx" else torch.jit.load(str(out)))
+    for batch in (1, 3):
+        x = torch.rand(batch, 1024, 3, generator=torch.Generator().manual_seed(batch))
+        with torch.no_grad():
+            eager = model(x).numpy()
+            got = run_exported(None, {"points": x.numpy()})[0] if fmt == "onnx" else run_exported(x).numpy()
+        assert got.shape == eager.shape
+        assert np.abs(got - eager).max() <= 1e-4 * max(1.0, np.abs(eager).max())
+
+
 def _shipped_or_skip():
     from pointenet.engine.checkpoint import shipped_models
 

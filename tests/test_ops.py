@@ -116,6 +116,22 @@ def test_knn_chunks_bound_the_block(monkeypatch):
     assert max(seen) <= 50_000 and len(seen) > 1
 
 
+@pytest.mark.parametrize("batch", [1, 3])
+def test_knn_traced_at_one_batch_size_runs_at_another(batch):
+    """Eager kNN splits the queries into blocks sized from B N; a trace at batch 2 (blocks of 256
+    of the 512 queries) must not replay its block starts with the run's block size."""
+    import warnings
+
+    g = torch.Generator().manual_seed(4)
+    r2, r = torch.rand(2, 1024, 3, generator=g), torch.rand(batch, 1024, 3, generator=g)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        traced = torch.jit.trace(lambda q, p: knn(q, p, 8)[1], (r2[:, :512], r2), check_trace=False)
+    idx = traced(r[:, :512], r)
+    brute = ((r[:, :512].unsqueeze(2) - r.unsqueeze(1)) ** 2).sum(-1).argsort(-1)[..., :8]
+    assert idx.shape == (batch, 512, 8) and torch.equal(idx, brute)
+
+
 def test_knn_large_cloud_runs_in_blocks():
     xyz = torch.rand(1, 16384, 3, generator=torch.Generator().manual_seed(3))
     d2, idx = knn(xyz[:, :64], xyz, 4, max_block=1 << 20)

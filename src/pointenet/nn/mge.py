@@ -10,6 +10,7 @@ from torch import nn
 
 from ..ops import (farthest_point_sample, gather, knn, normal_curvature, pose, pose_difference, pose_factors,
                    pose_table)
+from ..ops._checks import tracing
 from .layers import (LinearBN, ResidualBlock, _backward_coefficients, _batch_stats, _block_stats, _grad_stats,
                      batch_norm_rows, block_rows, bn_train_backward, bn_train_forward, column_sum, folded,
                      fused_training, in_place_eval, product, relu_grad, residual_chain_, synced, update_running_stats,
@@ -445,9 +446,12 @@ class SpatialEncoding(nn.Module):
             return None
         if kind == "offsets":
             return pose(src[blk], self.out_dim, self.alpha, self.beta)
-        t = src.index_select(0, rows[blk].reshape(-1)).view(*rows[blk].shape, -1)
-        if in_place:
-            out = t[..., :self.out_dim]
+        idx, shape = rows[blk].reshape(-1), (*rows[blk].shape, -1)
+        if tracing():  # the table's halves gathered apart: in an exported graph, slicing the
+            t = tuple(h.index_select(0, idx).view(shape) for h in src.chunk(2, -1))  # gathered rows copies them
+        else:
+            t = src.index_select(0, idx).view(shape)
+            out = t[..., :self.out_dim] if in_place else out
         return pose_difference(t, (factors[0][blk], factors[1][blk]), out=out)
 
     def _weights(self, kind: str, src: torch.Tensor | None, factors: tuple | None,

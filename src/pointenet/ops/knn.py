@@ -112,7 +112,8 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int,
 
     The queries are processed in chunks of about :data:`CACHE_BLOCK` distances (at least one query
     per cloud, and never more than ``max_block`` distances at once), each selected by
-    :func:`smallest`.
+    :func:`smallest`. Traced or exported graphs take all queries in one block, so that they hold
+    for every batch size.
 
     Args:
         query: ``[B, M, 3]`` float query points.
@@ -134,6 +135,8 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int,
     check_count(k, N, "knn k")
     query, ref = query.detach(), ref.detach()
     chunk = max(1, min(max_block, max(CACHE_BLOCK, B * N)) // max(1, B * N))
+    if tracing():  # one block: a traced loop keeps the recorded batch's block starts, while its
+        chunk = M  # block size (from the traced B) follows the run's batch, and blocks would overlap
     dists, idxs = [], []
     for start in range(0, M, chunk):
         d, i = smallest(square_distance(query[:, start:start + chunk], ref), k)

@@ -56,8 +56,11 @@ def pose_table(x: torch.Tensor, out_dim: int, alpha: float = 1000.0, beta: float
     D = x.shape[-1]
     F = _frequencies(out_dim, D)
     angle = x.detach().to(torch.float64).unsqueeze(-1) * _inv_freq(F, alpha, beta, x.device)
-    out = x.new_empty(*x.shape[:-1], 2, D, 2, F, dtype=dtype or x.dtype)  # [..., pose | swapped, coordinate, sin | cos, F]
     sin, cos = angle.sin(), angle.cos()
+    if tracing():  # stacked, not written into slices (which export as slow ScatterND nodes)
+        sin, cos = sin.to(dtype or x.dtype), cos.to(dtype or x.dtype)
+        return torch.stack([torch.stack([sin, cos], -2), torch.stack([cos, sin], -2)], -4).flatten(-4)
+    out = x.new_empty(*x.shape[:-1], 2, D, 2, F, dtype=dtype or x.dtype)  # [..., pose | swapped, coordinate, sin | cos, F]
     out[..., 0, :, 0, :], out[..., 0, :, 1, :] = sin, cos
     out[..., 1, :, 0, :], out[..., 1, :, 1, :] = cos, sin
     return out.flatten(-4)
@@ -71,7 +74,7 @@ def pose_factors(t_ctr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.cat([cos_c, cos_c], -2).flatten(-3), torch.cat([-sin_c, sin_c], -2).flatten(-3)
 
 
-def pose_difference(t_nbr: torch.Tensor, t_ctr: torch.Tensor | tuple[torch.Tensor, torch.Tensor],
+def pose_difference(t_nbr: torch.Tensor | tuple[torch.Tensor, torch.Tensor], t_ctr: torch.Tensor | tuple[torch.Tensor, torch.Tensor],
                     out: torch.Tensor | None = None) -> torch.Tensor:
     """PosE of a difference ``x_j - x_c`` from the tables of each term, by angle addition.
 
@@ -81,7 +84,8 @@ def pose_difference(t_nbr: torch.Tensor, t_ctr: torch.Tensor | tuple[torch.Tenso
     ``N`` points, not ``G x K`` neighbours). Same layout as :func:`pose`.
 
     Args:
-        t_nbr: ``[..., K, 2D]`` tables of the neighbours (``pose_table(x_j)``).
+        t_nbr: ``[..., K, 2D]`` tables of the neighbours (``pose_table(x_j)``), or its two halves
+            ``[..., K, D]`` each (gathered apart).
         t_ctr: ``[..., 1, 2D]`` (or broadcastable) tables of the centres (``pose_table(x_c)``), or
             their :func:`pose_factors` computed beforehand.
         out: optional ``[..., K, D]`` buffer to write into (no gradients then).
@@ -90,7 +94,11 @@ def pose_difference(t_nbr: torch.Tensor, t_ctr: torch.Tensor | tuple[torch.Tenso
         ``[..., K, D]`` equal to ``pose(x_j - x_c)`` up to the rounding of the tables.
     """
     a, b = t_ctr if isinstance(t_ctr, tuple) else pose_factors(t_ctr)
-    D = t_nbr.shape[-1] // 2
+    if isinstance(t_nbr, tuple):
+        first, second = t_nbr
+    else:
+        D = t_nbr.shape[-1] // 2
+        first, second = t_nbr[..., :D], t_nbr[..., D:]
     if out is None:
-        return t_nbr[..., :D] * a + t_nbr[..., D:] * b
-    return torch.mul(t_nbr[..., :D], a, out=out).addcmul_(t_nbr[..., D:], b)
+        return first * a + second * b
+    return torch.mul(first, a, out=out).addcmul_(second, b)
