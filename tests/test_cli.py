@@ -195,10 +195,8 @@ def test_export_matches_eager_with_another_batch_size(capsys, tiny_run, tmp_path
     assert np.abs(got - eager).max() <= 1e-4 * max(1.0, np.abs(eager).max())
 
 
-@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
-def test_exported_modelnet40_runs_at_batch_one_and_three(tmp_path, fmt):
-    """The full-size preset (1024 points: kNN in several query blocks, FPS and stage chunks the
-    tiny model never reaches), exported at batch 2, against eager at other batch sizes."""
+def _exported_matches_eager(tmp_path, fmt: str, preset: str, task: str, channels: int) -> None:
+    """``preset`` (random weights) exported at batch 2 against eager at batches 1 and 3."""
     import warnings
 
     import torch
@@ -210,18 +208,37 @@ def test_exported_modelnet40_runs_at_batch_one_and_three(tmp_path, fmt):
         pytest.importorskip("onnx")
         ort = pytest.importorskip("onnxruntime")
     torch.manual_seed(0)
-    model = create_model(preset="modelnet40").eval()
+    model = create_model(preset=preset).eval()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        out = export(model, "classification", fmt, tmp_path / ("m.onnx" if fmt == "onnx" else "m.pt"))
-    run_exported = (ort.InferenceSession(str(out)).run if fmt == "onnx" else torch.jit.load(str(out)))
+        out = export(model, task, fmt, tmp_path / ("m.onnx" if fmt == "onnx" else "m.pt"))
+    session = ort.InferenceSession(str(out)) if fmt == "onnx" else torch.jit.load(str(out))
     for batch in (1, 3):
-        x = torch.rand(batch, 1024, 3, generator=torch.Generator().manual_seed(batch))
+        g = torch.Generator().manual_seed(batch)
+        inputs = (torch.rand(batch, model.num_points, channels, generator=g),)
+        if task == "partseg":
+            inputs += (torch.randint(0, model.num_categories, (batch,), generator=g),)
         with torch.no_grad():
-            eager = model(x).numpy()
-            got = run_exported(None, {"points": x.numpy()})[0] if fmt == "onnx" else run_exported(x).numpy()
+            eager = model(*inputs).numpy()
+            if fmt == "onnx":
+                got = session.run(None, dict(zip(["points", "category"], (t.numpy() for t in inputs))))[0]
+            else:
+                got = session(*inputs).numpy()
         assert got.shape == eager.shape
         assert np.abs(got - eager).max() <= 1e-4 * max(1.0, np.abs(eager).max())
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+def test_exported_modelnet40_runs_at_batch_one_and_three(tmp_path, fmt):
+    """The full-size preset (1024 points: kNN in several query blocks, which the tiny model of
+    the test above never reaches)."""
+    _exported_matches_eager(tmp_path, fmt, "modelnet40", "classification", 3)
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+def test_exported_part_segmenter_runs_at_batch_one_and_three(tmp_path, fmt):
+    """Part segmentation: points with normals and a category id per shape, per-point logits."""
+    _exported_matches_eager(tmp_path, fmt, "synthetic-parts", "partseg", 6)
 
 
 def _shipped_or_skip():
