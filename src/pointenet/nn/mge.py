@@ -447,8 +447,9 @@ class SpatialEncoding(nn.Module):
         if kind == "offsets":
             return pose(src[blk], self.out_dim, self.alpha, self.beta)
         idx, shape = rows[blk].reshape(-1), (*rows[blk].shape, -1)
-        if tracing():  # the table's halves gathered apart: in an exported graph, slicing the
-            t = tuple(h.index_select(0, idx).view(shape) for h in src.chunk(2, -1))  # gathered rows copies them
+        # traced: the table's halves gathered apart (an exported graph copies slices of gathered rows)
+        if tracing():
+            t = tuple(h.index_select(0, idx).view(shape) for h in src.chunk(2, -1))
         else:
             t = src.index_select(0, idx).view(shape)
             out = t[..., :self.out_dim] if in_place else out

@@ -74,7 +74,8 @@ def pose_factors(t_ctr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.cat([cos_c, cos_c], -2).flatten(-3), torch.cat([-sin_c, sin_c], -2).flatten(-3)
 
 
-def pose_difference(t_nbr: torch.Tensor | tuple[torch.Tensor, torch.Tensor], t_ctr: torch.Tensor | tuple[torch.Tensor, torch.Tensor],
+def pose_difference(t_nbr: torch.Tensor | tuple[torch.Tensor, torch.Tensor],
+                    t_ctr: torch.Tensor | tuple[torch.Tensor, torch.Tensor],
                     out: torch.Tensor | None = None) -> torch.Tensor:
     """PosE of a difference ``x_j - x_c`` from the tables of each term, by angle addition.
 
