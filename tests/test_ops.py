@@ -20,13 +20,35 @@ def naive_fps(pts: np.ndarray, n: int, start: int) -> list[int]:
     return picked
 
 
+@pytest.mark.parametrize("backend", ["torch", "numpy"])
 @pytest.mark.parametrize("start", [0, 7])
-def test_fps_matches_naive_numpy(start):
+def test_fps_matches_naive_numpy(start, backend):
     g = torch.Generator().manual_seed(0)
     xyz = torch.rand(3, 200, 3, generator=g, dtype=torch.float64)
-    idx = farthest_point_sample(xyz, 50, start_idx=start, backend="torch")
+    idx = farthest_point_sample(xyz, 50, start_idx=start, backend=backend)
     for b in range(3):
         assert idx[b].tolist() == naive_fps(xyz[b].numpy(), 50, start)
+
+
+@pytest.mark.parametrize("backend", ["torch", "numpy"])
+def test_fps_breaks_exact_ties_toward_the_lowest_index(backend):
+    """Points of a small integer grid (float32): nearly every pick is an exact tie."""
+    g = torch.Generator().manual_seed(2)
+    xyz = torch.randint(0, 5, (2, 300, 3), generator=g).float()
+    idx = farthest_point_sample(xyz, 60, start_idx=3, backend=backend)
+    for b in range(2):
+        assert idx[b].tolist() == naive_fps(xyz[b].numpy(), 60, 3)
+
+
+def test_fps_auto_backend_choice():
+    from pointenet.ops.fps import NUMPY_FROM_POINTS, _auto_backend
+
+    small, large = torch.rand(1, NUMPY_FROM_POINTS // 2, 3), torch.rand(2, NUMPY_FROM_POINTS // 2, 3)
+    assert _auto_backend(small) == ("fpsample" if _has_fpsample() else "numpy")
+    assert _auto_backend(large) == "numpy"
+    assert _auto_backend(large.to(torch.bfloat16)) == "torch"
+    traced = torch.jit.trace(lambda x: farthest_point_sample(x, 8), (large[:, :64],), check_trace=False)
+    assert "aten::argmax" in str(traced.graph)  # recorded as torch ops, not a constant
 
 
 @pytest.mark.skipif(not _has_fpsample(), reason="fpsample not installed")
