@@ -63,6 +63,16 @@ def clouds(batch: int, n_points: int, seed: int = 0) -> torch.Tensor:
     return torch.from_numpy(np.stack(pts))
 
 
+def best_time(run, repeat: int = 3) -> float:
+    """The shortest of ``repeat`` timed calls of ``run``, in seconds."""
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     src = parser.add_mutually_exclusive_group()
@@ -97,22 +107,24 @@ def main(argv: list[str] | None = None) -> int:
 
     x = clouds(args.batch, model.num_points)
     with torch.no_grad():
-        start = time.time()
         ref = model(x).numpy()
-        t_torch = time.time() - start
-    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+        t_torch = best_time(lambda: model(x))
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = torch.get_num_threads()  # the cores PyTorch uses
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # idle threads sleep between runs
+    session = ort.InferenceSession(str(out), opts, providers=["CPUExecutionProvider"])
     inp = session.get_inputs()[0]
     print(f"graph input {inp.name} {inp.shape}, output {session.get_outputs()[0].name} "
           f"{session.get_outputs()[0].shape}")
-    start = time.time()
     (got,) = session.run(None, {inp.name: x.numpy()})
-    t_ort = time.time() - start
+    t_ort = best_time(lambda: session.run(None, {inp.name: x.numpy()}))
 
     diff = float(np.abs(got - ref).max())
     same = bool((got.argmax(1) == ref.argmax(1)).all())
     print(f"batch {args.batch}: max |onnxruntime - torch| = {diff:.2e} (logits up to {np.abs(ref).max():.2f}); "
           f"same predicted classes: {same}")
-    print(f"time for the batch: torch {t_torch * 1000:.0f} ms, onnxruntime {t_ort * 1000:.0f} ms")
+    print(f"time for the batch (best of 3, after a first run): torch {t_torch * 1000:.0f} ms, "
+          f"onnxruntime {t_ort * 1000:.0f} ms")
     print("result: " + json.dumps({"model": name, "onnx": str(out), "batch": args.batch, "max_abs_diff": diff,
                                    "same_argmax": same, "output_shape": list(got.shape)}))
     return 0
