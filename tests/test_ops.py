@@ -43,8 +43,9 @@ def test_fps_breaks_exact_ties_toward_the_lowest_index(backend):
 def test_fps_auto_backend_choice():
     from pointenet.ops.fps import NUMPY_FROM_POINTS, _auto_backend
 
-    small, large = torch.rand(1, NUMPY_FROM_POINTS // 2, 3), torch.rand(2, NUMPY_FROM_POINTS // 2, 3)
-    assert _auto_backend(small) == ("fpsample" if _has_fpsample() else "numpy")
+    small, large = torch.rand(4, NUMPY_FROM_POINTS // 2, 3), torch.rand(1, NUMPY_FROM_POINTS, 3)
+    assert _auto_backend(small) == ("fpsample" if _has_fpsample() else "numpy")  # by cloud size, not batch
+    assert _auto_backend(small[:1]) == _auto_backend(small)
     assert _auto_backend(large) == "numpy"
     assert _auto_backend(large.to(torch.bfloat16)) == "torch"
     traced = torch.jit.trace(lambda x: farthest_point_sample(x, 8), (large[:, :64],), check_trace=False)

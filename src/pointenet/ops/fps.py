@@ -10,9 +10,11 @@ import torch
 from ._checks import check_count, check_points, tracing
 
 BACKENDS = ("auto", "torch", "numpy", "fpsample")
-#: ``auto`` on a CPU takes fpsample (when installed) below this many points per call (``B N``),
-#: and the batched numpy loop from there on: fpsample's cost grows with ``B N`` per pick, the
-#: loop's is mostly a fixed few microseconds per pick (docs/performance.md, session 9).
+#: ``auto`` on a CPU takes fpsample (when installed) for clouds of fewer points than this, and
+#: the batched numpy loop for larger ones: fpsample's cost grows with the points per pick, the
+#: loop's is mostly a fixed few microseconds per pick (docs/performance.md, session 9). The
+#: choice depends on the cloud's size only, never on the batch: fpsample may break an exact
+#: distance tie differently, and a cloud's samples must not depend on its batch-mates.
 NUMPY_FROM_POINTS = 8192
 
 
@@ -29,9 +31,9 @@ def farthest_point_sample(xyz: torch.Tensor, n_samples: int, start_idx: int = 0,
         start_idx: index of the first pick, in ``[0, N)``.
         backend: ``"torch"`` (batched loop over picks, CPU or CUDA), ``"numpy"`` (the same loop
             in numpy, CPU), ``"fpsample"`` (the optional ``fpsample`` package, CPU;
-            ``pip install pointenet[fast]``) or ``"auto"``: on a CPU, fpsample for fewer than
-            :data:`NUMPY_FROM_POINTS` points in all (``B N``) when installed, else numpy; torch
-            on other devices and while tracing or exporting. The torch and numpy loops return
+            ``pip install pointenet[fast]``) or ``"auto"``: on a CPU, fpsample for clouds of
+            fewer than :data:`NUMPY_FROM_POINTS` points when installed, else numpy; torch on
+            other devices and while tracing or exporting. The torch and numpy loops return
             the same indices; fpsample too, except at exact ties in float32 distance, which it
             does not always break toward the lowest index (seen once in a 16,384-point cloud
             and once in eight 2,048-point clouds of uniform random points; none in sixteen
@@ -60,7 +62,7 @@ def _auto_backend(xyz: torch.Tensor) -> str:
     """The ``auto`` backend for ``xyz [B, N, 3]`` (see :func:`farthest_point_sample`)."""
     if xyz.device.type != "cpu" or tracing() or xyz.dtype not in (torch.float32, torch.float64):
         return "torch"  # (a traced or exported graph must record the torch ops, not constants)
-    if xyz.shape[0] * xyz.shape[1] < NUMPY_FROM_POINTS and _has_fpsample():
+    if xyz.shape[1] < NUMPY_FROM_POINTS and _has_fpsample():
         return "fpsample"
     return "numpy"
 
@@ -91,8 +93,8 @@ def _fps_torch(xyz: torch.Tensor, n_samples: int, start_idx: int) -> torch.Tenso
 def _fps_numpy(xyz: torch.Tensor, n_samples: int, start_idx: int) -> torch.Tensor:
     """:func:`_fps_torch`'s loop in numpy (same arithmetic and rounding, ties to the lowest
     index), writing into preallocated buffers: a few microseconds of overhead per pick instead
-    of tens, 2.6-3.5x faster than the torch loop on a CPU, and faster than fpsample once the
-    batch holds 8,192 points or more (1.6x at 16 x 1024, 2.1x for one 16,384-point cloud)."""
+    of tens, 2.6-3.5x faster than the torch loop on a CPU, and faster than fpsample once a call
+    holds 8,192 points or more (1.6x at 16 x 1024, 2.1x for one 16,384-point cloud)."""
     if xyz.device.type != "cpu" or xyz.dtype not in (torch.float32, torch.float64):
         raise ValueError("the numpy FPS backend takes float32 or float64 CPU tensors; use backend='torch'")
     coords = np.ascontiguousarray(xyz.detach().numpy().transpose(2, 0, 1))  # [3, B, N]
