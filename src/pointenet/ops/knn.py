@@ -134,9 +134,9 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int,
     N = ref.shape[1]
     check_count(k, N, "knn k")
     query, ref = query.detach(), ref.detach()
-    chunk = max(1, min(max_block, max(CACHE_BLOCK, B * N)) // max(1, B * N))
-    if tracing():  # one block: a traced loop keeps the recorded batch's block starts, while its
-        chunk = M  # block size (from the traced B) follows the run's batch, and blocks would overlap
+    # traced: one block (a traced loop would keep the recorded batch's block starts while its
+    # block size, computed from B, followed the run's batch, and the blocks would overlap)
+    chunk = M if tracing() else max(1, min(max_block, max(CACHE_BLOCK, B * N)) // max(1, B * N))
     dists, idxs = [], []
     for start in range(0, M, chunk):
         d, i = smallest(square_distance(query[:, start:start + chunk], ref), k)
