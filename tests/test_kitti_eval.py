@@ -4,6 +4,7 @@ The scenes are simulated here: boxes in front of a KITTI-like camera with per-cl
 2D boxes the projections of the 3D boxes (clipped to the image), truncation from the clipping.
 """
 
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -625,101 +626,99 @@ def test_cli_detect_eval_end_to_end(tmp_path, capsys):
     assert "kitti:ROOT" in capsys.readouterr().err
 
 
-# Reference numbers: the OpenPCDet ``kitti_object_eval_python`` evaluator (eval.py unchanged; its CUDA
-# rotated IoU replaced by a float64 shapely one, the devkit's double precision) run on exactly these
-# inputs, written as KITTI files (see docs/kitti-eval.md, "Cross-check").  Ours matched it to 0.0.
-REFERENCE_SETS = {
-    "small": lambda: (lambda gt: (gt, noisy_predictions(gt, 6, sigma=0.1)))(simulate_gt(5, 30)),
-    "stress": lambda: (lambda gt: (gt, noisy_predictions(gt, 14, sigma=0.1, dup=0.3, fp_rate=3.0, wrong_class=0.25,
-                                                         round_scores=1)))(
-        simulate_gt(13, 40, per_frame=(8, 18), max_iou_2d=1.0)),
-    "sim": lambda: (lambda gt: (gt, noisy_predictions(gt, 12, sigma=0.15)))(simulate_gt(11, 200, max_iou_2d=1.0)),
-}
-REFERENCE_AP = {
-    "small": {
-        ("car", "3d_r40"): (41.4702225585, 59.5795964429, 59.1212008076),
-        ("car", "bev_r40"): (41.6249982291, 62.2388990484, 61.7596563649),
-        ("car", "bbox_r40"): (42.7953869048, 64.6960815881, 62.4950659015),
-        ("car", "3d_r11"): (41.2861534796, 61.8245375099, 56.1474745451),
-        ("car", "bev_r11"): (41.3996847218, 62.8060907276, 63.341699996),
-        ("car", "bbox_r11"): (42.4810606061, 63.4227372744, 64.0464137506),
-        ("pedestrian", "3d_r40"): (13.1433823529, 53.2790767371, 52.9461131676),
-        ("pedestrian", "bev_r40"): (13.3695652174, 55.2591767707, 53.3830243676),
-        ("pedestrian", "bbox_r40"): (23.9552125198, 67.1663143149, 65.0839693956),
-        ("pedestrian", "3d_r11"): (17.5356506239, 54.7351985592, 54.6826960189),
-        ("pedestrian", "bev_r11"): (17.7865612648, 55.1289695479, 55.0201439843),
-        ("pedestrian", "bbox_r11"): (27.419149478, 68.3219919973, 67.7629659854),
-        ("cyclist", "3d_r40"): (27.125205051, 54.7384193984, 55.0905283105),
-        ("cyclist", "bev_r40"): (27.125205051, 57.4799860221, 58.0118924628),
-        ("cyclist", "bbox_r40"): (39.1827956989, 72.0085152944, 72.1727289241),
-        ("cyclist", "3d_r11"): (31.8251640832, 55.5529398831, 55.8674074464),
-        ("cyclist", "bev_r11"): (31.8251640832, 56.6622671265, 57.0484439803),
-        ("cyclist", "bbox_r11"): (41.7790811339, 69.3113391984, 69.3355751391),
-    },
-    "stress": {
-        ("car", "3d_r40"): (37.2262449272, 40.4128434526, 42.7392851604),
-        ("car", "bev_r40"): (39.3443065171, 40.792441586, 43.1042222068),
-        ("car", "bbox_r40"): (39.7925282603, 42.5910447979, 45.0087864379),
-        ("car", "3d_r11"): (38.5229714187, 41.0648516943, 42.8939842486),
-        ("car", "bev_r11"): (43.6644892467, 41.3604276404, 43.1674454312),
-        ("car", "bbox_r11"): (44.0866481189, 46.5964069653, 48.71549834),
-        ("pedestrian", "3d_r40"): (17.6385267275, 30.1396476224, 31.4963228024),
-        ("pedestrian", "bev_r40"): (19.2094017094, 32.4387258805, 33.5174804442),
-        ("pedestrian", "bbox_r40"): (26.9400507508, 41.8380129014, 43.1167921867),
-        ("pedestrian", "3d_r11"): (18.9344553751, 32.7675459853, 33.9793421873),
-        ("pedestrian", "bev_r11"): (20.0077700078, 34.1243463991, 35.1887496767),
-        ("pedestrian", "bbox_r11"): (28.2705994968, 42.8372020715, 44.0818044891),
-        ("cyclist", "3d_r40"): (22.0949810606, 34.1658341273, 36.5620695021),
-        ("cyclist", "bev_r40"): (22.1212121212, 34.1727454353, 36.7218083378),
-        ("cyclist", "bbox_r40"): (27.4168346774, 38.9018723434, 41.6386000459),
-        ("cyclist", "3d_r11"): (22.1590909091, 36.9173306708, 39.1468716119),
-        ("cyclist", "bev_r11"): (22.1763085399, 36.9424627, 39.3108922005),
-        ("cyclist", "bbox_r11"): (27.8103616813, 38.9351155174, 41.9232513606),
-    },
-    "sim": {
-        ("car", "3d_r40"): (24.3350104943, 37.4625664156, 39.6073773616),
-        ("car", "bbox_r11"): (45.8251402847, 57.4114096123, 66.1238722415),
-        ("pedestrian", "bev_r40"): (20.1888378902, 21.080661139, 24.7773160087),
-        ("cyclist", "3d_r40"): (21.7425338335, 30.5084739204, 33.7202318054),
-        ("cyclist", "3d_r11"): (25.1682518575, 33.071052485, 35.5712251678),
-    },
-    "real": {
-        ("car", "3d_r40"): (0.0, 1.8333333333, 1.8333333333),
-        ("car", "3d_r11"): (9.0909090909, 9.0909090909, 9.0909090909),
-        ("pedestrian", "bbox_r11"): (9.0909090909, 4.5454545455, 4.5454545455),
-    },
-}
+# The official C++ devkit's figures for these sets are fixtures (tests/fixtures/kitti_devkit/, made by
+# scripts/kitti_devkit_figures.py; see the README there): every AP of every set is asserted.
+DEVKIT_FIXTURES = Path(__file__).resolve().parent / "fixtures" / "kitti_devkit"
 
 
-def _evaluate_as_files(tmp_path, gt, dt, ids=None):
-    ids = ids or [f"{i:06d}" for i in range(len(gt))]
-    (tmp_path / "label_2").mkdir()
-    (tmp_path / "pred").mkdir()
-    for i, g, d in zip(ids, gt, dt):
-        write_label(tmp_path / "label_2" / f"{i}.txt", g, with_score=False)
-        write_label(tmp_path / "pred" / f"{i}.txt", d, with_score=True)
-    return evaluate_folder(tmp_path / "label_2", tmp_path / "pred")
+def snap_to_boundaries(annos, seed, share=0.35):
+    """Copies of ``annos`` with about ``share`` of the boxes put exactly on a difficulty boundary
+    (seeded): 2D height exactly 25 or 40 px from an integer top row, truncation exactly 0.15,
+    0.30 or 0.50.  DontCare rows are kept as they are."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for ann in annos:
+        ann = {k: np.array(v, copy=True) for k, v in ann.items()}
+        for i, name in enumerate(ann["name"]):
+            snap_h, snap_t = rng.random(2) < share
+            height, trunc = rng.choice([25.0, 40.0]), rng.choice([0.15, 0.30, 0.50])
+            if name == "DontCare":
+                continue
+            if snap_h:
+                top = float(np.floor(ann["bbox"][i, 1]))
+                ann["bbox"][i, 1], ann["bbox"][i, 3] = top, top + height
+            if snap_t:
+                ann["truncated"][i] = trunc
+        out.append(ann)
+    return out
 
 
-@pytest.mark.parametrize("name", ["small", "stress", "sim"])
-def test_matches_reference_evaluator(name, tmp_path):
-    gt, dt = REFERENCE_SETS[name]()
-    res = _evaluate_as_files(tmp_path, gt, dt)
-    for (cls, key), values in REFERENCE_AP[name].items():
-        assert tuple(res[cls][key][lv] for lv in LEVELS) == pytest.approx(values, abs=1e-8), (cls, key)
-
-
-def test_matches_reference_evaluator_on_real_frames(tmp_path):
+def _real_set():
     from pointenet.data.kitti_label import read_label
 
     label_dir = SHARED_KITTI / "training" / "label_2"
     if not label_dir.is_dir():
-        pytest.skip("../shared/data/kitti is absent")
-    ids = sorted(p.stem for p in label_dir.glob("*.txt"))
-    gt = [read_label(label_dir / f"{i}.txt") for i in ids]
-    res = _evaluate_as_files(tmp_path, gt, noisy_predictions(gt, 7, sigma=0.05), ids)
-    for (cls, key), values in REFERENCE_AP["real"].items():
-        assert tuple(res[cls][key][lv] for lv in LEVELS) == pytest.approx(values, abs=1e-8), (cls, key)
+        raise FileNotFoundError(f"{label_dir} is absent")
+    gt = [read_label(p) for p in sorted(label_dir.glob("*.txt"))]
+    return gt, noisy_predictions(gt, 7, sigma=0.05)
+
+
+def _with_predictions(gt, seed, **kw):
+    return gt, noisy_predictions(gt, seed, **kw)
+
+
+#: name -> () -> (ground truth, detections), one annotation dict per frame (all seeded)
+DEVKIT_SETS = {
+    "real": _real_set,
+    "small": lambda: _with_predictions(simulate_gt(5, 30), 6, sigma=0.1),
+    "stress": lambda: _with_predictions(simulate_gt(13, 40, per_frame=(8, 18), max_iou_2d=1.0), 14, sigma=0.1,
+                                        dup=0.3, fp_rate=3.0, wrong_class=0.25, round_scores=1),
+    "sim": lambda: _with_predictions(simulate_gt(11, 200, max_iou_2d=1.0), 12, sigma=0.15),
+    "boundaries": lambda: (lambda gt: (gt, snap_to_boundaries(noisy_predictions(gt, 53, sigma=0.1), 54)))(
+        snap_to_boundaries(simulate_gt(51, 200, max_iou_2d=1.0), 52)),
+}
+
+
+def devkit_set(name):
+    """Ground truth and detections of the cross-checked set ``name``."""
+    return DEVKIT_SETS[name]()
+
+
+def write_kitti_files(label_dir, result_dir, gt_annos, dt_annos):
+    """KITTI label and result files ``000000.txt ...`` (an empty result file for a frame without
+    detections, as the devkit needs one per frame)."""
+    write_folder(Path(label_dir), gt_annos, with_score=False)
+    write_folder(Path(result_dir), dt_annos, with_score=True)
+
+
+def inputs_sha256(label_dir, result_dir):
+    """SHA-256 of the label and result files (names and bytes), to tie a fixture to its inputs."""
+    digest = hashlib.sha256()
+    for folder in (Path(label_dir), Path(result_dir)):
+        for path in sorted(folder.glob("*.txt")):
+            digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+@pytest.mark.parametrize("name", list(DEVKIT_SETS))
+def test_matches_official_devkit_on_every_figure(name, tmp_path):
+    """All 54 APs (3 classes x bbox / bev / 3d x R40 / R11 x 3 levels) of each set equal the
+    official C++ devkit's, computed from its 17-digit precision curves."""
+    fixture = json.loads((DEVKIT_FIXTURES / f"{name}.json").read_text())
+    try:
+        gt, dt = devkit_set(name)
+    except FileNotFoundError as err:
+        pytest.skip(str(err))
+    write_kitti_files(tmp_path / "label_2", tmp_path / "pred", gt, dt)
+    assert inputs_sha256(tmp_path / "label_2", tmp_path / "pred") == fixture["inputs_sha256"], (
+        f"set {name!r}: the generated KITTI files differ from those the devkit evaluated; "
+        "regenerate the fixture with scripts/kitti_devkit_figures.py")
+    res = evaluate_folder(tmp_path / "label_2", tmp_path / "pred")
+    expected = fixture["ap"]
+    figures = [(c, k, lv) for c in ("car", "pedestrian", "cyclist") for k in KEYS for lv in LEVELS]
+    assert sorted((c, k, lv) for c in expected for k in expected[c] for lv in expected[c][k]) == sorted(figures)
+    for cls, key, level in figures:
+        assert res[cls][key][level] == pytest.approx(expected[cls][key][level], abs=1e-9), (name, cls, key, level)
 
 
 def test_no_detections_at_all_gives_zero_ap_not_an_error():
