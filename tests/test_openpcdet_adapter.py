@@ -2,9 +2,11 @@
 OpenPCDet's batch-dict layout (points [T, 5] = batch_idx, x, y, z, intensity; point_coords [T, 4];
 point_features [T, C]; gt_boxes [B, M, 8]) and registry shape (dicts named __all__)."""
 
+import re
 import subprocess
 import sys
 import types
+from pathlib import Path
 
 import pytest
 import torch
@@ -362,6 +364,46 @@ def test_detector_mixin_adds_dse_loss():
     assert isinstance(op.add_dse_loss(plain), Det)
 
 
+def adam_onecycle(model: nn.Module, lr: float = 1e-2) -> torch.optim.Adam:
+    """OpenPCDet's ``build_optimizer`` for ``adam_onecycle``, reimplemented: Adam over the trainable
+    parameters of the leaf modules (modules without children), in a BN group and a non-BN group."""
+    def leaves(m):
+        kids = list(m.children())
+        return [leaf for k in kids for leaf in leaves(k)] if kids else [m]
+
+    bn = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
+    groups = [[p for m in leaves(model) if isinstance(m, bn) == is_bn for p in m.parameters() if p.requires_grad]
+              for is_bn in (False, True)]
+    return torch.optim.Adam([{"params": g} for g in groups], lr=lr, betas=(0.9, 0.99))
+
+
+@pytest.mark.parametrize("mode", ["mge", "mge_dse", "mge_dse_nod"])
+def test_adam_onecycle_steps_every_plugin_parameter(mode):
+    _, points = make_points([256, 256], seed=9)
+    w = make_wrapper(mode).train()
+    opt = adam_onecycle(w)
+    out = w(batch(points, 2))
+    loss = w.get_loss(labels=cls_labels(512, seed=3))[0] + out["point_features"][:, C:].square().mean()
+    loss.backward()
+    before = {n: p.detach().clone() for n, p in w.named_parameters()}
+    opt.step()
+    stuck = [n for n, p in w.named_parameters()
+             if p.grad is not None and p.grad.abs().max() > 1e-6 and torch.equal(p.detach(), before[n])]
+    assert stuck == []
+    assert any(n.endswith("aggregate.weights.alpha") for n in before)   # MAA is in the plug-in
+
+
+def test_wrapper_refuses_parameters_outside_leaf_modules():
+    plugin = make_plugin()
+    assert op.non_leaf_parameters(plugin) == []
+    plugin.mge.register_parameter("gain", nn.Parameter(torch.ones(1)))   # a module with children
+    held = {id(p) for g in adam_onecycle(plugin).param_groups for p in g["params"]}
+    assert op.non_leaf_parameters(plugin) == ["mge.gain"]
+    assert [n for n, p in plugin.named_parameters() if id(p) not in held] == ["mge.gain"]
+    with pytest.raises(ValueError, match="adam_onecycle.*never update"):
+        op.PointeNetBackboneWrapper(FakeMSG(), plugin)
+
+
 def test_register_with_fake_pcdet(monkeypatch):
     backbones = types.ModuleType("pcdet.models.backbones_3d")
     backbones.__all__ = {"PointNet2MSG": FakeMSG}
@@ -401,3 +443,28 @@ def test_module_imports_without_pcdet():
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "PointeNetBackbone"
+
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "openpcdet.md"
+
+
+def test_doc_widths_match_the_plugin_and_the_snippet():
+    rows = re.findall(r"^\s*\| `(kitti|slim)` \| (`[^|]+`) \| (\d+) \| (\d+) \| `\[128, (\d+)\]`", DOC.read_text(), re.M)
+    seen = set()
+    for size, modes, plug, width, xyz_up in rows:
+        for mode in re.findall(r"`(\w+)`", modes):
+            out = PointeNetPlugin(mode=mode, size=size).out_channels
+            assert (int(plug), int(width), int(xyz_up)) == (out, 128 + out, 128 + out), (size, mode)
+            seen.add((size, mode))
+    assert seen == {(s, m) for s in ("kitti", "slim") for m in ("mge", "mge_dse", "mge_dse_nod")}
+    assert snippet_cfg()["ROI_HEAD"]["XYZ_UP_LAYER"] == [128, 128 + PointeNetPlugin(size="kitti").out_channels]
+
+
+def test_doc_versions_match_the_package_metadata():
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
+    meta = tomllib.loads((DOC.parents[1] / "pyproject.toml").read_text())["project"]
+    torch_req = next(d for d in meta["dependencies"] if d.startswith("torch"))
+    rows = [line for line in DOC.read_text().splitlines() if line.startswith("    | `pointenet` |")]
+    assert len(rows) == 1, "docs/openpcdet.md lacks the version table row of pointenet"
+    cells = [c.strip() for c in rows[0].split("|")[2:4]]
+    assert cells == [meta["requires-python"].replace(">=", ">= "), torch_req[len("torch"):].replace(">=", ">= ")]

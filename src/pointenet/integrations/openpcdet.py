@@ -27,6 +27,10 @@ and order: the ``j``-th ``point_coords`` row of frame ``b`` receives the plug-in
 so this is exact for PointRCNN; a backbone that returns a different number of points per frame
 gets a ``ValueError`` (and, with ``check_coords``, one that reorders or moves them).
 
+OpenPCDet's ``adam_onecycle`` optimizer (PointRCNN's default) collects parameters only from
+modules without submodules; every parameter of the plug-in lives in such a module, and the
+wrapper checks it (:func:`non_leaf_parameters`).
+
 Not tested against a real OpenPCDet install here: the tests use stand-ins with OpenPCDet's
 batch-dict layout and registry shape (``docs/openpcdet.md``).
 """
@@ -137,6 +141,16 @@ def foreground_from_gt_boxes(point_coords: torch.Tensor, gt_boxes: torch.Tensor,
 # the backbone wrapper (plain PyTorch)
 
 
+def non_leaf_parameters(module: nn.Module) -> list[str]:
+    """Names of the parameters held by a module that also has submodules.
+
+    OpenPCDet's ``adam_onecycle`` / ``adam_cosineanneal`` optimizers step only the parameters of
+    modules without children, so these would get gradients but never change.
+    """
+    return [f"{name}.{p}" if name else p for name, m in module.named_modules()
+            if next(m.children(), None) is not None for p, _ in m.named_parameters(recurse=False)]
+
+
 class PointeNetBackboneWrapper(nn.Module):
     """An OpenPCDet point backbone followed by the PointeNet plug-in on the raw points.
 
@@ -178,6 +192,10 @@ class PointeNetBackboneWrapper(nn.Module):
                 raise ValueError("the wrapped backbone has no num_point_features attribute: pass base_channels")
         if loss_weight < 0 or label_margin < 0:
             raise ValueError(f"loss_weight and label_margin must be >= 0, got {loss_weight}, {label_margin}")
+        stuck = non_leaf_parameters(plugin)
+        if stuck:
+            raise ValueError(f"plug-in parameters {stuck} sit in modules with submodules: OpenPCDet's "
+                             f"adam_onecycle optimizer would never update them")
         self.backbone, self.plugin = backbone, plugin
         self.base_channels = int(base_channels)
         self.num_point_features = self.base_channels + plugin.out_channels

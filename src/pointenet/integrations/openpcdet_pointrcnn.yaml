@@ -45,4 +45,6 @@ MODEL:
     # features and needs XYZ_UP_LAYER[-1] == that width (PointRCNNWithDSE checks it when built):
     ROI_HEAD:
         NAME: PointRCNNHead
-        XYZ_UP_LAYER: [128, 256]
+        XYZ_UP_LAYER: [128, 256]     # MODE mge: [128, 192]; SIZE slim: [128, 176], mge [128, 160]
+
+# OPTIMIZATION stays as it is: adam_onecycle trains every plug-in parameter.
