@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import struct
 from pathlib import Path
 
@@ -284,7 +285,9 @@ def test_npy(tmp_path):
     np.save(tmp_path / "a.npy", XYZ.astype(np.float64))
     np.testing.assert_array_equal(read_npy(tmp_path / "a.npy"), XYZ)
     np.save(tmp_path / "b.npy", np.concatenate([XYZ, NRM, XYZ[:, :1]], axis=1))  # 7 columns
-    np.testing.assert_array_equal(read_npy(tmp_path / "b.npy"), np.concatenate([XYZ, NRM], axis=1))
+    np.testing.assert_array_equal(read_npy(tmp_path / "b.npy"), XYZ)  # columns 3: not named: not read
+    out = read_npy(tmp_path / "b.npy", columns="xyz+normals")
+    np.testing.assert_array_equal(out, np.concatenate([XYZ, NRM], axis=1))
     np.save(tmp_path / "c.npy", np.arange(12, dtype=np.int32).reshape(4, 3))
     assert read_points(tmp_path / "c.npy").dtype == np.float32
     np.save(tmp_path / "obj.npy", np.array([[1, 2, "x"]], dtype=object), allow_pickle=True)
@@ -294,7 +297,9 @@ def test_npy(tmp_path):
 
 def test_txt_comma_six_columns(tmp_path):
     rows = "".join(",".join(f"{v:.9g}" for v in [*p, *n]) + "\n" for p, n in zip(XYZ, NRM))
-    out = read_points(write(tmp_path / "chair_0001.txt", rows))
+    path = write(tmp_path / "chair_0001.txt", rows)
+    np.testing.assert_array_equal(read_points(path), XYZ)
+    out = read_points(path, columns="xyz+normals")
     np.testing.assert_array_equal(out, np.concatenate([XYZ, NRM], axis=1))
 
 
@@ -312,6 +317,170 @@ def test_pts_count_line_and_csv_header(tmp_path):
     np.testing.assert_array_equal(read_txt(write(tmp_path / "c.csv", csv)), XYZ)
     with pytest.raises(PointFileError, match="ragged.txt: line 2: expected 3 values, got 2"):
         read_txt(write(tmp_path / "ragged.txt", "1 2 3\n4 5\n"))
+
+
+# ----------------------------------------------------------------------------- column meaning
+
+RGB = np.array([[255, 0, 0], [0, 128, 255], [12, 34, 56], [200, 200, 200]], dtype=np.float32)
+
+
+def _headerless(path: Path, table: np.ndarray) -> Path:
+    if path.suffix == ".npy":
+        np.save(path, table)
+        return path
+    sep = "," if path.suffix == ".csv" else " "
+    head = f"{len(table)}\n" if path.suffix == ".pts" else ""
+    return write(path, head + "".join(sep.join(repr(float(v)) for v in row) + "\n" for row in table))
+
+
+@pytest.mark.parametrize("suffix", [".npy", ".txt", ".xyz", ".pts", ".csv"])
+def test_headerless_six_columns_are_read_as_named(tmp_path, suffix):
+    """x y z r g b is never read as x y z nx ny nz: further columns are read only when named."""
+    rgb = _headerless(tmp_path / f"rgb{suffix}", np.concatenate([XYZ, RGB], axis=1))
+    nrm = _headerless(tmp_path / f"nrm{suffix}", np.concatenate([XYZ, NRM], axis=1))
+    np.testing.assert_array_equal(read_points(rgb), XYZ)  # default: colours are not normals
+    np.testing.assert_array_equal(read_points(rgb, columns="xyz+rgb"), XYZ)
+    np.testing.assert_array_equal(read_points(nrm), XYZ)
+    both = np.concatenate([XYZ, NRM], axis=1)
+    for columns in ("xyz+normals", "xyz+normal", "x,y,z,nx,ny,nz", "[x, y, z, nx, ny, nz]",
+                    ["x", "y", "z", "normal_x", "normal_y", "normal_z"]):
+        np.testing.assert_array_equal(read_points(nrm, columns=columns), both)
+    shuffled = _headerless(tmp_path / f"shuf{suffix}", np.concatenate([RGB, NRM[:, ::-1], XYZ[:, [2, 0, 1]]], 1))
+    out = read_points(shuffled, columns="r g b nz ny nx z x y")
+    np.testing.assert_array_equal(out, both)
+    msg = f"rgb{suffix}: has no normals: the columns x,y,z,r,g,b,nx,ny,nz are 9, the file has 6"
+    with pytest.raises(PointFileError, match=msg):
+        read_points(rgb, columns="x,y,z,r,g,b,nx,ny,nz")
+
+
+def test_headered_files_name_their_columns(tmp_path):
+    """PCD / PLY / CSV colour fields are not normals, with or without a columns option."""
+    rows = "".join(" ".join(f"{v:.9g}" for v in [*p, *c]) + "\n" for p, c in zip(XYZ, RGB))
+    pcd = write(tmp_path / "c.pcd", pcd_header(["x", "y", "z", "r", "g", "b"], [4] * 6, "FFFFFF", [1] * 6, 4,
+                                               "ascii") + rows.encode())
+    props = [("float", n) for n in "xyz"] + [("uchar", n) for n in ("red", "green", "blue")]
+    ply = write(tmp_path / "c.ply", ply_header("ascii", props) + rows.encode())
+    csv = write(tmp_path / "c.csv", "x,y,z,red,green,blue\n" + rows.replace(" ", ","))
+    for path in (pcd, ply, csv):
+        for columns in (None, "xyz+normals", "xyz+rgb"):
+            np.testing.assert_array_equal(read_points(path, columns=columns), XYZ)
+    rec = np.zeros(4, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<f4")])
+    rec["x"], rec["y"], rec["z"], rec["rgb"] = *XYZ.T, 4.2108e06
+    packed = write(tmp_path / "p.pcd", pcd_header(["x", "y", "z", "rgb"], [4] * 4, "FFFF", [1] * 4, 4, "binary")
+                   + rec.tobytes())
+    np.testing.assert_array_equal(read_points(packed), XYZ)
+
+
+@pytest.mark.parametrize("columns,problem", [
+    ("xyzn", "unknown preset"), ("xyz+nrm", "unknown preset"), ("x,y", "no z column"),
+    ("x,y,z,nx,ny", "normals need all of nx ny nz"),
+    ("x,x,y,z", "column 'x' named twice"), ("x,y,z,1", "'1' is not a column name"), (3, "no column names"),
+    ("", "no column names"), (["x", "y", "z", 4], "'4' is not a column name"), (["x", None], "no column names"),
+])  # fmt: skip
+def test_bad_columns_option(tmp_path, columns, problem):
+    path = _headerless(tmp_path / "a.npy", np.concatenate([XYZ, NRM], axis=1))
+    with pytest.raises(ValueError, match=re.escape(f"columns={columns!r}: {problem}; use one of xyz, xyz+normals")):
+        read_points(path, columns=columns)
+    with pytest.raises(ValueError, match=re.escape(f"--columns={columns!r}: {problem}")):
+        pio.parse_columns(columns, "--columns")
+
+
+def test_parse_columns_presets_and_lists():
+    assert pio.parse_columns(None) is None
+    assert pio.parse_columns("XYZ+RGB") == ("x", "y", "z", "r", "g", "b")
+    assert pio.parse_columns(" x y z intensity ") == ("x", "y", "z", "intensity")
+    assert pio.parse_columns(["X", "Y", "Z", "_", "_"]) == ("x", "y", "z", "_", "_")
+
+
+def test_folder_dataset_columns(tmp_path):
+    from pointenet.data.spec import build_dataset
+
+    table = np.concatenate([XYZ, NRM], axis=1)
+    for i in range(2):
+        d = tmp_path / f"cls{i}" / "train"
+        d.mkdir(parents=True)
+        np.save(d / "a.npy", table)
+    plain = build_dataset(f"folder:{tmp_path}", "train", 4, val_fraction=0.0)
+    named = build_dataset(f"folder:{tmp_path}", "train", 4, val_fraction=0.0, columns="xyz+normals")
+    assert plain[0]["points"].shape == (4, 3) and named[0]["points"].shape == (4, 6)
+    np.testing.assert_array_equal(sorted(named[0]["points"][:, 3:].numpy().tolist()), sorted(NRM.tolist()))
+    with pytest.raises(ValueError, match="data.columns='xyz\\+nrm'"):
+        build_dataset(f"folder:{tmp_path}", "train", 4, columns="xyz+nrm")
+
+
+# ----------------------------------------------------------------------------- data past the declared size
+
+
+def _one_more_record(fmt: str) -> tuple[bytes, bytes]:
+    """(a valid file of the 4 XYZ points in ``fmt``, the bytes of one more point in that encoding)."""
+    xyz3 = ("xyz", [4] * 3, "FFF", [1] * 3)
+    if fmt == "pcd-binary":
+        return pcd_header(*xyz3, 4, "binary") + XYZ.tobytes(), XYZ[:1].tobytes()
+    if fmt == "pcd-ascii":
+        return pcd_header(*xyz3, 4, "ascii") + b"1 2 3\n" * 4, b"1 2 3\n"
+    if fmt == "pcd-compressed":
+        cols = XYZ.T.copy().tobytes()
+        return pcd_header(*xyz3, 4, "binary_compressed") + compressed_body(lzf_literal(cols), len(cols)), b"\x00"
+    props = [("float", n) for n in "xyz"]
+    face = "element face 1\nproperty list uchar int vertex_indices\n"
+    if fmt == "ply-ascii":
+        return ply_header("ascii", props, after=face) + b"1 2 3\n" * 4 + b"3 0 1 2\n", b"3 0 1 3\n"
+    endian = "<" if fmt == "ply-le" else ">"
+    kind = "binary_little_endian" if fmt == "ply-le" else "binary_big_endian"
+    tri = struct.pack(endian + "B3i", 3, 0, 1, 2)
+    return ply_header(kind, props, after=face) + XYZ.astype(endian + "f4").tobytes() + tri, tri
+
+
+EXTRA_FORMATS = ["pcd-binary", "pcd-compressed", "pcd-ascii", "ply-ascii", "ply-le", "ply-be"]
+
+
+@pytest.mark.parametrize("fmt", EXTRA_FORMATS)
+def test_more_data_than_declared_is_rejected(tmp_path, fmt):
+    """Binary files with data past the header's size are rejected as ASCII ones are."""
+    valid, record = _one_more_record(fmt)
+    suffix = ".pcd" if fmt.startswith("pcd") else ".ply"
+    exact = write(tmp_path / f"exact{suffix}", valid)
+    assert read_points(exact).shape == (4, 3)
+    longer = write(tmp_path / f"longer{suffix}", valid + record)
+    with pytest.raises(PointFileError, match=f"longer{suffix}: .*(declares|says)"):
+        read_points(longer)
+    if "ascii" not in fmt:
+        assert read_points(write(tmp_path / f"eol{suffix}", valid + b"\n")).shape == (4, 3)  # a line ending
+
+
+def test_more_data_than_declared_messages(tmp_path):
+    valid, record = _one_more_record("pcd-binary")
+    msg = ("big.pcd: more data than the header declares: 60 bytes of binary data, the header declares "
+           "POINTS 4 x 12 bytes = 48 bytes")
+    with pytest.raises(PointFileError, match=msg):
+        read_points(write(tmp_path / "big.pcd", valid + record))
+    valid, record = _one_more_record("ply-le")
+    msg = ("big.ply: more data than the header declares: 75 bytes of binary data, the header declares "
+           "elements of 61 bytes")  # 4 x 12 vertex bytes + 13 face bytes; then 13 more and a line ending
+    with pytest.raises(PointFileError, match=msg):
+        read_points(write(tmp_path / "big.ply", valid + record + b"\n"))
+    np.save(tmp_path / "big.npy", XYZ)
+    (tmp_path / "big.npy").write_bytes((tmp_path / "big.npy").read_bytes() + XYZ[:1].tobytes())
+    with pytest.raises(PointFileError, match=r"big.npy: more data than the header declares: 60 bytes .*\[4, 3\]"):
+        read_points(tmp_path / "big.npy")
+    off = write(tmp_path / "big.off", off_text(CUBE_V, CUBE_F) + "3 0 1 2\n")
+    with pytest.raises(PointFileError, match="big.off: more data than the header declares: 15 lines"):
+        read_points(off)
+
+
+def test_ply_list_rows_of_varying_length(tmp_path):
+    """Faces of 3 and 4 vertices (the row-by-row walk) in every encoding, and data past them."""
+    props = [("float", n) for n in "xyz"]
+    face = "element face 2\nproperty list uchar int vertex_indices\nproperty float quality\n"
+    ascii_rows = "".join(" ".join(f"{v:.9g}" for v in p) + "\n" for p in XYZ) + "3 0 1 2 0.5\n4 0 1 2 3 1.5\n"
+    files = {"ascii": ply_header("ascii", props, after=face) + ascii_rows.encode()}
+    for kind, e in (("binary_little_endian", "<"), ("binary_big_endian", ">")):
+        faces = struct.pack(e + "B3if", 3, 0, 1, 2, 0.5) + struct.pack(e + "B4if", 4, 0, 1, 2, 3, 1.5)
+        files[kind] = ply_header(kind, props, after=face) + XYZ.astype(e + "f4").tobytes() + faces
+    for kind, data in files.items():
+        np.testing.assert_array_equal(read_ply(write(tmp_path / f"{kind}.ply", data)), XYZ)
+        with pytest.raises(PointFileError, match=f"{kind}_long.ply: more data than the header declares"):
+            read_ply(write(tmp_path / f"{kind}_long.ply", data + b"7 8\n"))
 
 
 # ----------------------------------------------------------------------------- writers and dispatch

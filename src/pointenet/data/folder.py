@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .io import SUPPORTED_SUFFIXES, read_points
+from .io import SUPPORTED_SUFFIXES, parse_columns, read_points
 from .transforms import normalize_unit_sphere, resample
 
 LAYOUT = ("expected a folder tree ROOT/<class>/<split>/<file>, e.g. ROOT/chair/train/chair_0001.pcd, "
@@ -34,12 +34,28 @@ class FolderDataset(Dataset):
     out of ``train`` (``val_fraction`` of each class, chosen by ``seed``) and those files are left
     out of ``train``, so tuning never sees the test split.
 
-    Items: ``dict(points=float32 [num_points, C], label=int64 scalar)`` with ``C`` 3 or 6.
+    ``sampling`` chooses the ``num_points`` rows of a file with more: ``first`` (the first rows, every
+    time) or ``random`` (a new random subset each time a ``train`` item is read, drawn from torch's
+    seeded global generator; other splits keep the first rows so that evaluation is repeatable).
+
+    ``columns`` says what the columns of headerless files (``.npy``, text without a name row) hold:
+    ``xyz`` (the default: further columns are not read), ``xyz+normals``, ``xyz+rgb`` or a list of
+    names such as ``[x, y, z, nx, ny, nz]`` (:func:`~pointenet.data.io.parse_columns`). PCD, PLY
+    and OFF files name their columns themselves.
+
+    Items: ``dict(points=float32 [num_points, C], label=int64 scalar)`` with ``C`` 3 or 6 (normals).
     """
 
+    SAMPLING = ("first", "random")
+
     def __init__(self, root: str | Path, split: str = "train", num_points: int = 1024,
-                 val_fraction: float = 0.1, seed: int = 0):
+                 val_fraction: float = 0.1, seed: int = 0, sampling: str = "first",
+                 columns: str | list[str] | None = None):
+        if sampling not in self.SAMPLING:
+            raise ValueError(f"data.sampling={sampling!r}; choose one of {', '.join(self.SAMPLING)}")
+        self.columns = parse_columns(columns, "data.columns")
         self.root, self.split, self.num_points = Path(root), split, num_points
+        self.random_subsets = sampling == "random" and split == "train"
         classes, items = _files(self.root, split)
         if not items and split == "val":
             classes, items = _files(self.root, "train")
@@ -69,5 +85,7 @@ class FolderDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict:
         path, label = self.items[i]
-        pts = normalize_unit_sphere(resample(read_points(path, n_samples=self.num_points), self.num_points))
+        rng = np.random.default_rng(int(torch.randint(2**62, ()))) if self.random_subsets else None
+        pts = normalize_unit_sphere(resample(read_points(path, self.num_points, columns=self.columns),
+                                                   self.num_points, rng))
         return {"points": torch.from_numpy(pts), "label": torch.tensor(label, dtype=torch.long)}

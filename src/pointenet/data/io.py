@@ -2,25 +2,38 @@
 
 Every reader returns a ``float32`` array of shape ``[N, C]``: ``C == 3`` (x, y, z) or ``C == 6``
 (x, y, z, nx, ny, nz) when the file carries normals. Every problem with a file (missing, empty,
-malformed header, truncated data, non-finite values, ...) raises :class:`PointFileError`, whose
-message starts with the file path, e.g. ``"bunny.pcd: truncated binary data: expected 12288
-bytes, got 100"``. Readers never return silently wrong values, and every loop is bounded by the
-size of the file.
+malformed header, truncated data, more data than the header declares, non-finite values, ...)
+raises :class:`PointFileError`, whose message starts with the file path, e.g. ``"bunny.pcd:
+truncated binary data: expected 12288 bytes, got 100"``. Every loop is bounded by the size of the
+file. (A text file cut in the middle of its last number cannot be told from a complete one.)
 
 Formats (dispatch on the suffix, case-insensitive, in :func:`read_points`):
 
 * ``.pcd``: PCL v0.7 point cloud data; ``DATA ascii``, ``binary`` and ``binary_compressed``
   (LZF, fields stored column-wise). Fields ``x y z`` plus ``normal_x normal_y normal_z``
-  (or ``nx ny nz``) are read, every other field is ignored. Binary data are little-endian.
+  (or ``nx ny nz``) are read, every other field (``rgb``, ``intensity``, ...) is ignored.
+  Binary data are little-endian.
 * ``.ply``: ascii, binary_little_endian and binary_big_endian; the ``vertex`` element's
-  ``x y z`` (+ ``nx ny nz``); other elements (faces, ...) are skipped or ignored.
+  ``x y z`` (+ ``nx ny nz``); other properties (``red green blue``, ...) and elements (faces,
+  ...) are read past and ignored.
 * ``.off``: ASCII OFF meshes (also ``COFF``/``NOFF``/``CNOFF`` and the broken ``OFF490 518 0``
-  header of ModelNet); vertices, or ``n_samples`` points sampled area-uniformly on the faces.
-* ``.npy``: numeric arrays ``[N, C]``, ``C >= 3``; columns ``3:6`` are normals when ``C >= 6``.
+  header of ModelNet); vertices (with normals for ``NOFF``), or ``n_samples`` points sampled
+  area-uniformly on the faces.
+* ``.npy``: numeric arrays ``[N, C]``, ``C >= 3``.
 * ``.txt``, ``.xyz``, ``.pts``, ``.csv``: one point per row, whitespace- or comma-separated,
-  ``>= 3`` columns (columns ``3:6`` are normals when there are ``>= 6``, as in ModelNet40's
-  ``normal_resampled``); ``#`` comment lines and blank lines are skipped; an optional first
-  line holding a single integer point count (PTS) or a row of column names (CSV) is understood.
+  ``>= 3`` columns; ``#`` comment lines and blank lines are skipped; an optional first line
+  holding a single integer point count (PTS) or a row of column names (CSV) is understood.
+
+Column meaning. PCD, PLY, OFF and text files with a row of column names say what their columns
+hold, and normals are read by name only: colours are never taken for normals. ``.npy`` and text
+files without a name row do not: their first three columns are x, y, z and further columns are
+*not* read unless the ``columns`` option (:func:`parse_columns`) names them, e.g.
+``columns="xyz+normals"`` for ModelNet40's ``normal_resampled`` files (x y z nx ny nz) or
+``columns="xyz+rgb"`` (x y z r g b: read as xyz). Files with a header ignore ``columns``.
+
+Sizes. The data must match what the header declares (PCD ``POINTS``, PLY elements, ``.npy``
+shape, OFF counts): data cut short and data going on past the declared size are both errors
+naming the declared and found sizes; after binary data one trailing line ending is allowed.
 """
 
 from __future__ import annotations
@@ -38,6 +51,8 @@ import numpy as np
 __all__ = [
     "PointFileError",
     "SUPPORTED_SUFFIXES",
+    "COLUMN_PRESETS",
+    "parse_columns",
     "read_points",
     "read_pcd",
     "read_ply",
@@ -53,6 +68,15 @@ PathLike = Union[str, os.PathLike]
 SUPPORTED_SUFFIXES: Tuple[str, ...] = (".pcd", ".ply", ".off", ".npy", ".txt", ".xyz", ".pts", ".csv")
 
 _NORMAL_NAMES = (("normal_x", "normal_y", "normal_z"), ("nx", "ny", "nz"))
+
+COLUMN_PRESETS = {
+    "xyz": ("x", "y", "z"),
+    "xyz+normals": ("x", "y", "z", "nx", "ny", "nz"),
+    "xyz+rgb": ("x", "y", "z", "r", "g", "b"),
+}
+_PRESET_ALIASES = {"xyz+normal": "xyz+normals"}
+
+Columns = Union[str, Sequence[str], None]
 
 
 class PointFileError(ValueError):
@@ -167,6 +191,83 @@ def _select(
     return xyz, None
 
 
+def parse_columns(columns: Columns, option: str = "columns") -> Optional[Tuple[str, ...]]:
+    """Names of the leading columns of headerless files (``.npy``, text without a name row).
+
+    Args:
+        columns: ``None`` (x, y, z in the first three columns, further columns not read), a preset
+            of :data:`COLUMN_PRESETS` (``xyz``, ``xyz+normals``, ``xyz+rgb``), or column names as a
+            list or a comma/space separated string, e.g. ``"x,y,z,nx,ny,nz"`` or
+            ``["x", "y", "z", "intensity"]``. ``x y z`` are required; normals are ``nx ny nz``
+            (or ``normal_x normal_y normal_z``), all three or none; other names are read past.
+            Columns after the named ones are ignored.
+        option: how the caller spells the option, for the error message (``data.columns``, ...).
+
+    Returns:
+        The lower-case names, or ``None`` for ``None``.
+
+    Raises:
+        ValueError: an unknown preset, a bad or repeated name, no x/y/z, an incomplete normal trio.
+    """
+    if columns is None:
+        return None
+    if isinstance(columns, str):
+        text = columns.strip().strip("[]").strip().lower()
+        text = _PRESET_ALIASES.get(text, text)
+        names = COLUMN_PRESETS.get(text) or tuple(t for t in re.split(r"[,\s]+", text) if t)
+        if len(names) == 1:
+            raise ValueError(f"{option}={columns!r}: unknown preset; use one of {', '.join(COLUMN_PRESETS)} "
+                             "or column names such as x,y,z,nx,ny,nz")
+    elif isinstance(columns, (list, tuple)) and all(isinstance(c, (str, int, float)) for c in columns):
+        names = tuple(str(c).strip().lower() for c in columns)  # YAML reads [x, y, z, 1] with an int
+    else:
+        names = ()
+    problem = _columns_problem(names)
+    if problem:
+        presets = ", ".join(COLUMN_PRESETS)
+        raise ValueError(f"{option}={columns!r}: {problem}; use one of {presets} or column names such as "
+                         "x,y,z,nx,ny,nz")
+    return names
+
+
+def _columns_problem(names: Tuple[str, ...]) -> Optional[str]:
+    """What is wrong with a list of column names, or ``None``."""
+    if not names:
+        return "no column names"
+    bad = [n for n in names if not _NAME.fullmatch(n)]
+    if bad:
+        return f"{bad[0]!r} is not a column name"
+    meaningful = [n for n in names if n in ("x", "y", "z") or any(n in trio for trio in _NORMAL_NAMES)]
+    twice = sorted({n for n in meaningful if meaningful.count(n) > 1})
+    if twice:
+        return f"column {twice[0]!r} named twice"
+    missing = [a for a in "xyz" if a not in names]
+    if missing:
+        return f"no {'/'.join(missing)} column"
+    for trio in _NORMAL_NAMES:
+        if 0 < sum(n in names for n in trio) < 3:
+            return f"normals need all of {' '.join(trio)}"
+    return None
+
+
+def _headerless(
+    path: PathLike, width: int, names: Optional[Tuple[str, ...]]
+) -> Tuple[List[int], Optional[List[int]]]:
+    """Indices of x, y, z and of the normals in a headerless table ``[N, width]`` named by ``names``."""
+    names = names or COLUMN_PRESETS["xyz"]
+    if width < len(names):
+        normal = {n for trio in _NORMAL_NAMES for n in trio}
+        lack = "has no normals: " if normal & set(names[width:]) else ""
+        raise _err(path, f"{lack}the columns {','.join(names)} are {len(names)}, the file has {width}")
+    return _select(path, names, "column")
+
+
+def _reject_extra(path: PathLike, extra: bytes, found: str, declared: str) -> None:
+    """Data past the declared size (other than one trailing line ending) is an error."""
+    if extra and extra not in (b"\n", b"\r\n"):
+        raise _err(path, f"more data than the header declares: {found}, the header declares {declared}")
+
+
 def _stack(columns: Sequence[np.ndarray], idx: Sequence[int]) -> np.ndarray:
     """Columns ``[N]`` picked by ``idx`` stacked into ``[N, len(idx)]``."""
     return np.stack([columns[i] for i in idx], axis=1)
@@ -191,7 +292,9 @@ def _finish(path: PathLike, xyz: np.ndarray, normals: Optional[np.ndarray] = Non
 # ----------------------------------------------------------------------------- dispatch
 
 
-def read_points(path: PathLike, n_samples: Optional[int] = None, seed: int = 0) -> np.ndarray:
+def read_points(
+    path: PathLike, n_samples: Optional[int] = None, seed: int = 0, columns: Columns = None
+) -> np.ndarray:
     """Read a point cloud file of any supported format, chosen by its suffix (case-insensitive).
 
     Args:
@@ -199,22 +302,30 @@ def read_points(path: PathLike, n_samples: Optional[int] = None, seed: int = 0) 
         n_samples: for meshes (``.off`` with faces) the number of points sampled on the surface;
             ``None`` returns the vertices. Point formats always return all their points.
         seed: seed of ``np.random.default_rng`` for the surface sampling.
+        columns: meaning of the columns of headerless files (``.npy``, text without a name row),
+            see :func:`parse_columns`; ``None`` reads x, y, z only. Checked for every file,
+            used by headerless ones only.
 
     Returns:
         ``float32`` array ``[N, 3]`` (x, y, z) or ``[N, 6]`` (x, y, z, nx, ny, nz).
 
     Raises:
         PointFileError: unsupported suffix, missing/empty/malformed/truncated file, non-finite values.
+        ValueError: a bad ``columns`` or ``n_samples``.
     """
     _check_n_samples(n_samples)
+    names = parse_columns(columns)
     suffix = Path(path).suffix.lower()
     if suffix not in SUPPORTED_SUFFIXES:
         supported = ", ".join(SUPPORTED_SUFFIXES)
         raise _err(path, f"unsupported file suffix {suffix or '(none)'!r}; supported: {supported}")
     if suffix == ".off":
         return read_off(path, n_samples, seed)
-    readers = {".pcd": read_pcd, ".ply": read_ply, ".npy": read_npy}
-    return readers.get(suffix, read_txt)(path)
+    if suffix == ".pcd":
+        return read_pcd(path)
+    if suffix == ".ply":
+        return read_ply(path)
+    return (read_npy if suffix == ".npy" else read_txt)(path, names)
 
 
 def _check_n_samples(n_samples: Optional[int]) -> None:
@@ -372,6 +483,8 @@ def _pcd_binary(path: PathLike, data: bytes, start: int, layout: _PcdLayout) -> 
     expected, got = layout.points * record.itemsize, len(data) - start
     if got < expected:
         raise _err(path, f"truncated binary data: expected {expected} bytes, got {got}")
+    declared = f"POINTS {layout.points} x {record.itemsize} bytes = {expected} bytes"
+    _reject_extra(path, data[start + expected :], f"{got} bytes of binary data", declared)
     rec = np.frombuffer(data, dtype=record, count=layout.points, offset=start)
     return [rec[f"f{i}"].reshape(layout.points, -1) for i in range(len(layout.names))]
 
@@ -390,6 +503,8 @@ def _pcd_compressed(path: PathLike, data: bytes, start: int, layout: _PcdLayout)
     body = data[start + 8 : start + 8 + csize]
     if len(body) < csize:
         raise _err(path, f"truncated binary_compressed data: expected {csize} bytes, got {len(body)}")
+    found = f"{len(data) - start - 8} bytes of compressed data"
+    _reject_extra(path, data[start + 8 + csize :], found, f"{csize} compressed bytes")
     try:
         raw = _lzf_decompress(body, usize)
     except ValueError as e:
@@ -488,9 +603,9 @@ class _PlyElement:
 def read_ply(path: PathLike) -> np.ndarray:
     """Read a ``.ply`` file (ascii, binary_little_endian or binary_big_endian).
 
-    Uses the ``vertex`` element's ``x y z`` (required) and ``nx ny nz`` (or ``normal_x ...``).
-    Elements before ``vertex`` (with or without list properties) are skipped, those after it
-    (``face``, ...) are ignored.
+    Uses the ``vertex`` element's ``x y z`` (required) and ``nx ny nz`` (or ``normal_x ...``);
+    its other properties (``red green blue``, ...) are ignored. Every element is read past (with
+    or without list properties): the data must hold exactly what the header declares.
 
     Returns:
         ``float32`` array ``[n_vertex, 3]`` or ``[n_vertex, 6]`` (with normals).
@@ -506,9 +621,9 @@ def read_ply(path: PathLike) -> np.ndarray:
     if vertex.count == 0:
         raise _err(path, "contains no points (element vertex 0)")
     if fmt == "ascii":
-        cols = _ply_ascii(path, data[start:], elements[: vi + 1])
+        cols = _ply_ascii(path, data[start:], elements, vi)
     else:
-        cols = _ply_binary(path, data, start, elements[: vi + 1], _PLY_FORMATS[fmt])
+        cols = _ply_binary(path, data, start, elements, vi, _PLY_FORMATS[fmt])
     return _finish(path, _stack(cols, xyz), _stack(cols, normals) if normals else None)
 
 
@@ -556,12 +671,16 @@ def _ply_header_line(path: PathLike, words: List[str], fmt: Optional[str], eleme
     raise _err(path, f"malformed PLY header: cannot parse line {line[:60]!r}")
 
 
-def _ply_ascii(path: PathLike, data: bytes, elements: List[_PlyElement]) -> List[Optional[np.ndarray]]:
-    """Walk ASCII elements; return float64 columns ``[count]`` of the last one's scalar properties."""
+def _ply_ascii(path: PathLike, data: bytes, elements: List[_PlyElement], keep: int) -> List[Optional[np.ndarray]]:
+    """Walk all ASCII elements; return float64 columns ``[count]`` of element ``keep``'s scalar properties."""
     tokens = _decode(path, data).split()
     pos, cols = 0, []
     for i, elem in enumerate(elements):
-        pos, cols = _ply_ascii_element(path, tokens, pos, elem, collect=i == len(elements) - 1)
+        pos, got = _ply_ascii_element(path, tokens, pos, elem, collect=i == keep)
+        cols = got if i == keep else cols
+    if pos != len(tokens):
+        raise _err(path, f"more data than the header declares: {len(tokens)} ascii values, "
+                         f"the header's elements hold {pos}")
     return cols
 
 
@@ -576,6 +695,14 @@ def _ply_ascii_element(path, tokens: List[str], pos: int, elem: _PlyElement, col
             return pos + need, []
         table = _to_float(path, tokens[pos : pos + need], where).reshape(elem.count, -1)
         return pos + need, [table[:, j] for j in range(len(elem.props))]
+    fixed = _ply_ascii_fixed(tokens, pos, elem)
+    if fixed is not None:
+        end, width, scalars = fixed
+        block = tokens[pos:end]
+        if not collect:
+            return end, []
+        rows = [v for row in zip(*(block[s::width] for s in scalars)) for v in row]
+        return end, _scalar_columns(path, rows, elem, where)
     rows: List[str] = []
     for _ in range(elem.count if elem.props else 0):  # every row consumes >= 1 token
         for prop in elem.props:
@@ -594,6 +721,31 @@ def _ply_ascii_element(path, tokens: List[str], pos: int, elem: _PlyElement, col
     return pos, _scalar_columns(path, rows, elem, where) if collect else []
 
 
+def _ply_ascii_fixed(tokens: List[str], pos: int, elem: _PlyElement):
+    """Fast path when every row's lists have the first row's lengths (e.g. all triangles).
+
+    Returns ``(end position, tokens per row, offsets of the scalar tokens in a row)``, or ``None``
+    when the rows differ (then they are walked one by one).
+    """
+    width, scalars, counts = 0, [], []
+    for prop in elem.props:
+        if prop.count_dtype is None:
+            scalars.append(width)
+            width += 1
+            continue
+        if pos + width >= len(tokens) or not tokens[pos + width].isdigit():
+            return None
+        counts.append((width, tokens[pos + width]))
+        width += 1 + int(tokens[pos + width])
+    end = pos + elem.count * width
+    if end > len(tokens):
+        return None
+    block = tokens[pos:end]
+    if any(block[c::width].count(k) != elem.count for c, k in counts):
+        return None
+    return end, width, scalars
+
+
 def _scalar_columns(path, values: List, elem: _PlyElement, where: str) -> List[Optional[np.ndarray]]:
     """Row-major scalar values -> one column per property (``None`` for list properties)."""
     scalars = [j for j, p in enumerate(elem.props) if p.count_dtype is None]
@@ -608,23 +760,55 @@ def _scalar_columns(path, values: List, elem: _PlyElement, where: str) -> List[O
     return cols
 
 
-def _ply_binary(path: PathLike, data: bytes, pos: int, elements: List[_PlyElement], endian: str):
-    """Walk binary elements from byte ``pos``; return columns ``[count]`` of the last one's scalars."""
+def _ply_binary(path: PathLike, data: bytes, pos: int, elements: List[_PlyElement], keep: int, endian: str):
+    """Walk all binary elements from byte ``pos``; return columns ``[count]`` of element ``keep``'s scalars."""
     cols: List[Optional[np.ndarray]] = []
+    start = pos
     for i, elem in enumerate(elements):
-        collect = i == len(elements) - 1
+        collect = i == keep
         if elem.has_lists:
-            pos, cols = _ply_binary_rows(path, data, pos, elem, endian, collect)
-            continue
-        record = np.dtype([(f"p{j}", endian + p.dtype) for j, p in enumerate(elem.props)])
+            fixed = _ply_binary_fixed(data, pos, elem, endian)
+            if fixed is None:
+                pos, got = _ply_binary_rows(path, data, pos, elem, endian, collect)
+                cols = got if collect else cols
+                continue
+            record = fixed
+        else:
+            record = np.dtype([(f"p{j}", endian + p.dtype) for j, p in enumerate(elem.props)])
         need, got = elem.count * record.itemsize, len(data) - pos
         if need > got:
             raise _err(path, f"truncated binary data: element {elem.name!r} needs {need} bytes, got {got}")
         if collect:
             rec = np.frombuffer(data, dtype=record, count=elem.count, offset=pos)
-            cols = [rec[f"p{j}"] for j in range(len(elem.props))]
+            cols = [rec[f"p{j}"] if p.count_dtype is None else None for j, p in enumerate(elem.props)]
         pos += need
+    found = f"{len(data) - start} bytes of binary data"
+    _reject_extra(path, data[pos:], found, f"elements of {pos - start} bytes")
     return cols
+
+
+def _ply_binary_fixed(data: bytes, pos: int, elem: _PlyElement, endian: str) -> Optional[np.dtype]:
+    """Record dtype of an element with lists when every row has the first row's list lengths, else ``None``."""
+    fields, lengths, p = [], [], pos
+    for j, prop in enumerate(elem.props):
+        if prop.count_dtype is None:
+            fields.append((f"p{j}", endian + prop.dtype))
+            p += np.dtype(prop.dtype).itemsize
+            continue
+        size = np.dtype(prop.count_dtype).itemsize
+        if p + size > len(data):
+            return None
+        (k,) = struct.unpack_from(endian + _STRUCT_CHARS[prop.count_dtype], data, p)
+        if k < 0 or p + size + k * np.dtype(prop.dtype).itemsize > len(data):
+            return None
+        fields += [(f"c{j}", endian + prop.count_dtype), (f"l{j}", endian + prop.dtype, (k,))]
+        lengths.append((f"c{j}", k))
+        p += size + k * np.dtype(prop.dtype).itemsize
+    record = np.dtype(fields)
+    if elem.count == 0 or pos + elem.count * record.itemsize > len(data):
+        return None
+    rec = np.frombuffer(data, dtype=record, count=elem.count, offset=pos)
+    return record if all((rec[c] == k).all() for c, k in lengths) else None
 
 
 def _ply_binary_rows(path, data: bytes, pos: int, elem: _PlyElement, endian: str, collect: bool):
@@ -697,6 +881,9 @@ def _off_parse(path: PathLike, lines: List[Tuple[int, str]]):
         raise _err(path, "contains no points (0 vertices)")
     if len(body) < nv + nf:
         raise _err(path, f"truncated OFF data: expected {nv} vertex + {nf} face lines, got {len(body)}")
+    if len(body) > nv + nf:
+        raise _err(path, f"more data than the header declares: {len(body)} lines after the counts, "
+                         f"the header declares {nv} vertices + {nf} faces")
     width = 6 if match.group(3) else 3
     table = _rows_to_array(path, body[:nv], width, exact=False)
     normals = table[:, 3:6] if width == 6 else None
@@ -740,11 +927,15 @@ def _sample_triangles(path: PathLike, verts: np.ndarray, tris: np.ndarray, n: in
 # ----------------------------------------------------------------------------- NPY
 
 
-def read_npy(path: PathLike) -> np.ndarray:
+def read_npy(path: PathLike, columns: Columns = None) -> np.ndarray:
     """Read a ``.npy`` numeric array ``[N, C]``, ``C >= 3`` (loaded with ``allow_pickle=False``).
 
+    Args:
+        columns: what the ``C`` columns hold (:func:`parse_columns`); ``None``: x, y, z first,
+            further columns not read.
+
     Returns:
-        ``float32`` array ``[N, 3]`` (columns 0:3), or ``[N, 6]`` (columns 0:6) when ``C >= 6``.
+        ``float32`` array ``[N, 3]``, or ``[N, 6]`` when ``columns`` names normals.
     """
     data = _read_bytes(path)
     _npy_check_header(path, data)
@@ -756,7 +947,8 @@ def read_npy(path: PathLike) -> np.ndarray:
         raise _err(path, f"unsupported dtype {arr.dtype} (need a numeric array)")
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise _err(path, f"expected an array of shape [N, C] with C >= 3, got shape {list(arr.shape)}")
-    return _finish(path, arr[:, :3], arr[:, 3:6] if arr.shape[1] >= 6 else None)
+    xyz, normals = _headerless(path, arr.shape[1], parse_columns(columns))
+    return _finish(path, arr[:, xyz], arr[:, normals] if normals else None)
 
 
 def _npy_check_header(path: PathLike, data: bytes) -> None:
@@ -777,6 +969,7 @@ def _npy_check_header(path: PathLike, data: bytes) -> None:
     need, got = int(np.prod(shape, dtype=object)) * dtype.itemsize, len(data) - f.tell()
     if got < need:
         raise _err(path, f"truncated .npy data: expected {need} bytes, got {got}")
+    _reject_extra(path, data[f.tell() + need :], f"{got} bytes of data", f"shape {list(shape)}, {need} bytes")
 
 
 # ----------------------------------------------------------------------------- text
@@ -785,15 +978,19 @@ def _npy_check_header(path: PathLike, data: bytes) -> None:
 _NAME = re.compile(r"[A-Za-z_][\w.]*")
 
 
-def read_txt(path: PathLike) -> np.ndarray:
+def read_txt(path: PathLike, columns: Columns = None) -> np.ndarray:
     """Read a text point file (``.txt``/``.xyz``/``.pts``/``.csv``): one point per row, ``>= 3`` columns.
 
     Values are separated by whitespace or commas. Blank lines and lines starting with ``#`` are
     skipped. The first row may be a single integer point count (checked against the rows) or a
     row of column names (then ``x y z`` and ``nx ny nz``/``normal_x ...`` are picked by name).
 
+    Args:
+        columns: what the columns of a file without a name row hold (:func:`parse_columns`);
+            ``None``: x, y, z first, further columns not read. A name row takes precedence.
+
     Returns:
-        ``float32`` array ``[N, 3]``, or ``[N, 6]`` (columns 3:6 as normals) with ``>= 6`` columns.
+        ``float32`` array ``[N, 3]``, or ``[N, 6]`` when the name row or ``columns`` names normals.
     """
     lines = _text_lines(_decode(path, _read_bytes(path)))
     declared, names = None, None
@@ -813,7 +1010,7 @@ def read_txt(path: PathLike) -> np.ndarray:
     if names:
         xyz, normals = _select(path, names, "column")
     else:
-        xyz, normals = [0, 1, 2], ([3, 4, 5] if width >= 6 else None)
+        xyz, normals = _headerless(path, width, parse_columns(columns))
     return _finish(path, table[:, xyz], table[:, normals] if normals else None)
 
 

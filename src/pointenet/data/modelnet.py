@@ -263,7 +263,7 @@ class ModelNet40Normal(Dataset):
         return len(self.items)
 
     def _read(self, path: Path) -> np.ndarray:
-        pts = read_txt(path)
+        pts = read_txt(path, "xyz+normals" if self.use_normals else "xyz")
         if self.use_normals and pts.shape[1] < 6:
             raise PointFileError(f"{path}: has no normals (3 columns) but use_normals=True")
         if len(pts) < self.num_points:

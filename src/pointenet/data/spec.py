@@ -54,7 +54,7 @@ def build_dataset(spec: str, split: str, num_points: int, seed: int = 0, **optio
     common = dict(split=split, num_points=num_points, seed=seed)
     if kind == "folder":
         from .folder import FolderDataset
-        return FolderDataset(root, **common, **_pick(options, "val_fraction"))
+        return FolderDataset(root, **common, **_pick(options, "val_fraction", "sampling", "columns"))
     if kind == "modelnet40":
         from .modelnet import ModelNet40H5, ModelNet40Normal
         if list(Path(root).glob("ply_data_*.h5")):

@@ -29,7 +29,8 @@ def input_features(points: torch.Tensor, features: list[str], gravity_axis: int 
             parts.append(points[..., :3])
         elif f == "normal":
             if points.shape[-1] < 6:
-                raise ValueError(f"the model expects normals: points must be [B, N, 6], got {list(points.shape)}")
+                raise ValueError(f"the model expects normals: points must be [B, N, 6], got {list(points.shape)} "
+                                 "(.npy / headerless text files: data.columns=xyz+normals)")
             parts.append(points[..., 3:6])
         else:
             h = points[..., gravity_axis:gravity_axis + 1]
