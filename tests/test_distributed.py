@@ -13,15 +13,26 @@ import torch.distributed as dist
 
 from conftest import TINY
 
-# Same seed, same global batch (16), no dropout (its masks are drawn per rank), synced batch norm.
-# One epoch of 4 steps: the two runs differ by float rounding (sums over each rank's rows, then over
-# ranks), and rounding-level differences flip near-tied max-pooling arg-maxes now and then, after
-# which the trajectories drift apart (AdamW also turns the rounding noise of the zero-gradient
-# biases before batch norm into full-size steps). Seen with either eq.-4 path: 0.2 % apart in
-# training loss by the third epoch of 6 steps with SGD. Over these 4 steps the losses agree to
-# 1e-8; exactness itself is checked step-wise in test_ddp_step_gradients_equal_one_process.
-JOB = [*TINY, "data.train_size=64", "train.epochs=1", "model.dropout=0", "train.sync_bn=true",
-       "train.device=cpu"]
+# Same seed, same global batch, no dropout (its masks are drawn per rank), synced batch norm; three
+# epochs of 4 steps per task. The two runs differ by float rounding (sums over each rank's rows,
+# then over ranks), and rounding-level differences flip near-tied max-pooling arg-maxes now and
+# then, after which the trajectories drift apart (AdamW also turns the rounding noise of the
+# zero-gradient biases before batch norm into full-size steps). Measured over these 12 steps: the
+# per-epoch training losses agree to 5e-6 relative (classification) and 4e-5 (part segmentation);
+# with dropout on, 2e-2 by the second epoch. Exactness itself is checked step-wise in
+# test_ddp_step_gradients_equal_one_process. Detection is not covered: its stage-2 RoI sampling and
+# box jitter draw from each rank's own random stream, so a 2-process run follows another trajectory
+# (2.6 % apart in loss after one epoch of a tiny detector).
+COMMON = ["train.epochs=3", "model.dropout=0", "train.sync_bn=true", "train.device=cpu"]
+SEG = ["--preset", "synthetic-parts", "model.num_points=128", "data.num_points=128", "model.embed_dim=12",
+       "model.k=8", "model.reducers=[4,4]", "model.dim_expansion=[2,2]", "model.blocks=[1,1]",
+       "model.surface_neighbours=[8,null]", "model.decoder_dims=[24,16]", "model.decoder_blocks=[1,1]",
+       "data.train_size=32", "data.val_size=8", "data.test_size=8", "train.batch_size=8"]
+JOBS = {  # task: (train arguments, validation metric, its resolution: one shape of the val split)
+    "classification": ([*TINY, "data.train_size=64", *COMMON], "val_oa", 1 / 24),
+    "partseg": ([*SEG, *COMMON], "val_inst_miou", 1 / 8),
+}
+LOSS_RTOL = 1e-3  # stated tolerance on every epoch's training loss (25x the largest measured gap)
 
 
 def _free_port() -> int:
@@ -35,28 +46,36 @@ def _log(run) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
+def _train(out, job: list[str], nproc: int) -> subprocess.CompletedProcess:
+    launch = ([] if nproc == 1 else
+              ["-m", "torch.distributed.run", "--nproc_per_node", str(nproc), "--master_port", str(_free_port())])
+    return subprocess.run([sys.executable, *launch, "-m", "pointenet", "train", "--out", str(out), "--no-progress",
+                           "--json", *job], capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                          timeout=600)
+
+
 @pytest.mark.skipif(not dist.is_available(), reason="torch.distributed is not available")
-def test_ddp_matches_single_process(tmp_path):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    single = subprocess.run([sys.executable, "-m", "pointenet", "train", "--out", str(tmp_path / "one"),
-                             "--no-progress", "--json", *JOB], capture_output=True, text=True, env=env,
-                            timeout=600)
-    assert single.returncode == 0, single.stderr
-    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-                          "--master_port", str(_free_port()), "-m", "pointenet", "train",
-                          "--out", str(tmp_path / "two"), "--no-progress", "--json", *JOB],
-                         capture_output=True, text=True, env=env, timeout=600)
+@pytest.mark.parametrize("task", sorted(JOBS))
+def test_ddp_reproduces_the_single_process_loss_curve(tmp_path, task):
+    job, metric, resolution = JOBS[task]
+    single = _train(tmp_path / "one", job, 1)
+    assert single.returncode == 0, single.stderr[-3000:]
+    ddp = _train(tmp_path / "two", job, 2)
     assert ddp.returncode == 0, ddp.stderr[-3000:]
     one = json.loads(single.stdout.strip().splitlines()[-1])
     two = [json.loads(line) for line in ddp.stdout.strip().splitlines() if line.startswith("{")]
     assert len(two) == 1, "only rank 0 prints"
     two = two[0]
-    # Stated tolerance: the per-epoch training loss agrees to 1e-3 relative (float reduction order
-    # differs between one and two processes), accuracies to one shape in 24.
-    for a, b in zip(_log(tmp_path / "one"), _log(tmp_path / "two"), strict=True):
-        assert float(b["train_loss"]) == pytest.approx(float(a["train_loss"]), rel=1e-3)
-        assert abs(float(b["val_oa"]) - float(a["val_oa"])) <= 1 / 24 + 1e-9
-    assert abs(two["test_oa"] - one["test_oa"]) <= 1 / 24 + 1e-9
+    assert one["task"] == two["task"] == task
+    curves = list(zip(_log(tmp_path / "one"), _log(tmp_path / "two"), strict=True))
+    assert [int(a["epoch"]) for a, _ in curves] == [1, 2, 3]
+    losses = [float(a["train_loss"]) for a, _ in curves]
+    assert losses[-1] < losses[0]  # a curve, not a constant
+    for a, b in curves:
+        assert float(b["train_loss"]) == pytest.approx(float(a["train_loss"]), rel=LOSS_RTOL)
+        assert abs(float(b[metric]) - float(a[metric])) <= resolution + 1e-9
+    test_metric = "test_" + metric.removeprefix("val_")
+    assert abs(two[test_metric] - one[test_metric]) <= resolution + 1e-9
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(p.name for p in (tmp_path / "one").iterdir())
 
 
