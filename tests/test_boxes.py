@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from pointenet.ops.boxes import (BinBasedCoder, ResidualCoder, bev_corners, bev_iou, bev_iou_aligned,
-                                 box_corners, enlarge_boxes, iou_3d, iou_3d_aligned, limit_period,
-                                 nms_rotated, points_in_boxes, points_in_boxes_index)
+from pointenet.models.detector.coders import BinBasedCoder, ResidualCoder
+from pointenet.ops.boxes import (bev_corners, bev_iou, bev_iou_aligned, box_corners, enlarge_boxes, iou_3d,
+                                 iou_3d_aligned, limit_period, nms_rotated, points_in_boxes,
+                                 points_in_boxes_index)
 
 shapely = pytest.importorskip("shapely")
 from shapely.geometry import Polygon  # noqa: E402

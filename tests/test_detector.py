@@ -19,8 +19,8 @@ from pointenet.data.spec import build_dataset
 from pointenet.metrics.kitti import evaluate_folder
 from pointenet.metrics.kitti import kitti_eval
 from pointenet.models import create_model, load_preset
-from pointenet.models.pointrcnn import (PointRCNN, boxes_from_canonical, boxes_to_canonical,
-                                        canonical_transform, point_targets, sample_roi_points)
+from pointenet.models.detector import (PointRCNN, boxes_from_canonical, boxes_to_canonical,
+                                       canonical_transform, point_targets, sample_roi_points)
 from pointenet.ops.boxes import points_in_boxes
 from pointenet.tasks import detection as T
 

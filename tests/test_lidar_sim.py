@@ -188,14 +188,14 @@ def test_bev_png(tmp_path, frames):
 
 def test_object_parts_lie_inside_their_box():
     """Every primitive of every object class lies >= 3 cm inside the labelled box (bottom: on the ground)."""
-    from pointenet.data import lidar_sim as sim
+    from pointenet.data.lidar_sim.shapes import INSET, car_parts, cyclist_parts, pedestrian_parts, sample_size
 
     rng = np.random.default_rng(0)
-    makers = {"Car": sim._car_parts, "Van": lambda l, w, h, r: sim._car_parts(l, w, h, r, van=True),
-              "Pedestrian": sim._pedestrian_parts, "Cyclist": sim._cyclist_parts}
+    makers = {"Car": car_parts, "Van": lambda l, w, h, r: car_parts(l, w, h, r, van=True),
+              "Pedestrian": pedestrian_parts, "Cyclist": cyclist_parts}
     for _ in range(100):
         for cls, make in makers.items():
-            l, w, h = sim._sample_size(rng, cls)
+            l, w, h = sample_size(rng, cls)
             for geom, albedo in make(l, w, h, rng):
                 assert 0 < albedo < 1
                 if geom[0] == "box":
@@ -209,4 +209,4 @@ def test_object_parts_lie_inside_their_box():
                     _, x, y, z, r = geom
                     reach = (abs(x) + r, abs(y) + r, z - r, z + r)
                 margin = min(l / 2 - reach[0], w / 2 - reach[1], h - reach[3])
-                assert margin >= sim._INSET - 1e-9 and reach[2] >= 0, (cls, geom)
+                assert margin >= INSET - 1e-9 and reach[2] >= 0, (cls, geom)

@@ -32,3 +32,21 @@ def check_count(requested: int, available: int, what: str) -> None:
         raise ValueError(f"{what} must be at least 1, got {requested}")
     if requested > available:
         raise ValueError(f"{what}: requested {requested} but the cloud has only {available} points")
+
+
+def check_boxes(boxes: torch.Tensor, name: str, dims: tuple[int, ...] = (7,),
+                ndim: int | None = None) -> None:
+    """Raise ``ValueError`` unless ``boxes`` is a finite floating ``[..., d]`` tensor with ``d`` in
+    ``dims`` and non-negative sizes."""
+    want = "[" + ("N, " if ndim == 2 else "..., ") + "|".join(map(str, dims)) + "]"
+    if not isinstance(boxes, torch.Tensor):
+        raise ValueError(f"{name} must be a {want} torch.Tensor, got {type(boxes).__name__}")
+    if boxes.dim() < 1 or boxes.shape[-1] not in dims or (ndim is not None and boxes.dim() != ndim):
+        raise ValueError(f"{name} must have shape {want}, got {list(boxes.shape)}")
+    if not boxes.is_floating_point():
+        raise ValueError(f"{name} must be floating point, got {boxes.dtype}")
+    if not torch.isfinite(boxes).all():
+        raise ValueError(f"{name} holds NaN or infinite values")
+    sizes = boxes[..., 3:6] if boxes.shape[-1] == 7 else boxes[..., 2:4]
+    if (sizes < 0).any():
+        raise ValueError(f"{name} has negative sizes (l, w, h must be >= 0)")

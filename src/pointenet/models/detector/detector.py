@@ -1,0 +1,245 @@
+"""The PointRCNN-style detector: backbone and plug-in features, stage-1 proposals, stage-2
+refinement, joint losses (see :mod:`pointenet.models.detector`)."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+from torch import nn
+
+from ...ops.boxes import nms_rotated
+from ..registry import register_model
+from ..scene import PointeNetPlugin
+from .backbone import KITTI_BACKBONE, PointNet2Backbone
+from .blocks import mlp_head
+from .canonical import boxes_from_canonical, canonical_anchors
+from .coders import BinBasedCoder, ResidualCoder
+from .heads import RefineNet, pool_roi_points
+from .losses import rcnn_loss, rpn_loss
+from .targets import jitter_boxes, point_targets, sample_rois
+
+CLASSES = ("Car", "Pedestrian", "Cyclist")
+#: Mean (l, w, h) per class, metres (KITTI's, as OpenPCDet's PointRCNN).
+MEAN_SIZES = {"Car": (3.9, 1.6, 1.56), "Pedestrian": (0.8, 0.6, 1.73), "Cyclist": (1.76, 0.6, 1.73)}
+PLUGINS = ("none", "mge", "mge_dse", "mge_dse_nod")
+
+#: Defaults of stage 1 (``rpn``) and stage 2 (``rcnn``); PointRCNN / OpenPCDet values.
+RPN_DEFAULTS = dict(head_dim=128, loc_scope=3.0, loc_bin_size=0.5, num_heading_bin=12, gt_margin=0.2,
+                    pre_nms_train=9000, post_nms_train=512, pre_nms_test=9000, post_nms_test=100,
+                    nms_train=0.8, nms_test=0.85, focal_alpha=0.25, focal_gamma=2.0, size_weight=3.0,
+                    reg_weight=1.0)
+RCNN_DEFAULTS = dict(pool_margin=1.0, num_points=512, local_dim=128, merge_dim=128, mlps=(128, 256, 512),
+                     head_dims=(256, 256), roi_per_image=128, fg_ratio=0.5, reg_fg_thresh=0.55,
+                     cls_fg_thresh=0.6, cls_bg_thresh=0.45, gt_jitter=4, depth_norm=70.0, score_thresh=0.1,
+                     nms_thresh=0.1, max_detections=100, corner_weight=1.0, beta=1.0 / 9.0)
+
+
+def _merged(defaults: dict, given: dict | None, what: str) -> dict:
+    cfg = copy.deepcopy(defaults)
+    unknown = sorted(set(given or {}) - set(cfg))
+    if unknown:
+        raise ValueError(f"unknown {what} option(s) {unknown}; known: {sorted(cfg)}")
+    cfg.update(given or {})
+    return cfg
+
+
+@register_model("pointrcnn", task="detection")
+class PointRCNN(nn.Module):
+    """PointRCNN-style detector (see :mod:`pointenet.models.detector`).
+
+    Args:
+        classes: detected KITTI types (default Car, Pedestrian, Cyclist).
+        mean_sizes: ``{class: (l, w, h)}``; default :data:`MEAN_SIZES`.
+        in_channels: 4 (xyz + reflectance) or 3.
+        num_points: points per frame the model is built for (recorded; frames may differ).
+        backbone: :class:`PointNet2Backbone` arguments (default :data:`KITTI_BACKBONE`).
+        plugin: ``none``, ``mge``, ``mge_dse`` or ``mge_dse_nod`` (the rows of Tab. 7).
+        plugin_size: ``kitti`` or ``slim`` (:data:`~pointenet.models.scene.SCENE_SIZES`).
+        plugin_args: more :class:`~pointenet.models.scene.PointeNetPlugin` arguments.
+        plugin_weight: weight of the plug-in's DSE loss.
+        rpn, rcnn: stage options (:data:`RPN_DEFAULTS`, :data:`RCNN_DEFAULTS`).
+    """
+
+    def __init__(self, classes=CLASSES, mean_sizes: dict | None = None, in_channels: int = 4,
+                 num_points: int = 16384, backbone: dict | None = None, plugin: str = "none",
+                 plugin_size: str = "kitti", plugin_args: dict | None = None, plugin_weight: float = 1.0,
+                 rpn: dict | None = None, rcnn: dict | None = None):
+        super().__init__()
+        if plugin not in PLUGINS:
+            raise ValueError(f"unknown plugin {plugin!r}; choose one of {PLUGINS}")
+        self.classes, self.in_channels, self.num_points = list(classes), int(in_channels), int(num_points)
+        sizes = dict(MEAN_SIZES, **(mean_sizes or {}))
+        missing = [c for c in self.classes if c not in sizes]
+        if missing:
+            raise ValueError(f"no mean size for class(es) {missing}; give mean_sizes")
+        self.register_buffer("mean_sizes", torch.tensor([sizes[c] for c in self.classes], dtype=torch.float32))
+        self.rpn_cfg, self.rcnn_cfg = _merged(RPN_DEFAULTS, rpn, "rpn"), _merged(RCNN_DEFAULTS, rcnn, "rcnn")
+        self.backbone = PointNet2Backbone(in_channels, **_merged(KITTI_BACKBONE, backbone, "backbone"))
+        self.plugin_name, self.plugin_weight = plugin, float(plugin_weight)
+        self.plugin = None
+        if plugin != "none":
+            self.plugin = PointeNetPlugin(plugin, size=plugin_size, in_channels=in_channels, **(plugin_args or {}))
+        feat = self.feature_dim
+        r = self.rpn_cfg
+        self.coder = BinBasedCoder(r["loc_scope"], r["loc_bin_size"], r["num_heading_bin"])
+        self.residual = ResidualCoder()
+        self.cls_head = mlp_head(feat, [r["head_dim"]], len(self.classes))
+        nn.init.constant_(self.cls_head[-1].bias, -math.log(99.0))   # focal-loss prior 0.01
+        self.reg_head = mlp_head(feat, [r["head_dim"]], self.coder.code_size)
+        c = self.rcnn_cfg
+        self.refine = RefineNet(feat, c["local_dim"], c["merge_dim"], c["mlps"], c["head_dims"])
+
+    @property
+    def feature_dim(self) -> int:
+        """Channels of the per-point features both stages see (backbone + plug-in)."""
+        return self.backbone.out_dim + (self.plugin.out_channels if self.plugin is not None else 0)
+
+    def min_points(self) -> int:
+        n = self.backbone.min_points
+        return max(n, self.plugin.min_points()) if self.plugin is not None else n
+
+    # ---------------------------------------------------------------- shared
+    def point_features(self, points: torch.Tensor):
+        """``points [B, N, 3+]`` -> ``(features [B, N, C_b + C_p], plug-in output dict or None)``;
+        row ``i`` of the features belongs to point ``i``."""
+        if points.dim() != 3 or points.shape[-1] < self.in_channels:
+            raise ValueError(f"points must be [B, N, {self.in_channels}], got {list(points.shape)}")
+        if not torch.isfinite(points).all():
+            raise ValueError("points hold NaN or infinite values")
+        if points.shape[1] < self.min_points():
+            raise ValueError(f"too few points: this detector needs at least {self.min_points()} per frame, "
+                             f"got {points.shape[1]}")
+        points = points[..., :self.in_channels]
+        feat = self.backbone(points)
+        if self.plugin is None:
+            return feat, None
+        out = self.plugin(points)
+        return torch.cat([feat, out["features"]], -1), out
+
+    def _stage1(self, points: torch.Tensor):
+        feat, plug = self.point_features(points)
+        return feat, plug, self.cls_head(feat), self.reg_head(feat)
+
+    def _decode(self, xyz: torch.Tensor, reg: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        boxes = self.coder.decode(xyz, reg, self.mean_sizes[labels])
+        return torch.cat([boxes[:, :3], boxes[:, 3:6].clamp_min(0.1), boxes[:, 6:]], 1)
+
+    @torch.no_grad()
+    def proposals(self, xyz: torch.Tensor, cls: torch.Tensor, reg: torch.Tensor):
+        """Stage-1 proposals of one frame: ``xyz [N, 3]``, ``cls [N, K]``, ``reg [N, code]`` ->
+        ``(boxes [P, 7], scores [P], labels [P])`` after top-k and rotated NMS."""
+        r, train = self.rpn_cfg, self.training
+        score, label = cls.sigmoid().max(-1)
+        top = score.topk(min(r["pre_nms_train" if train else "pre_nms_test"], len(score))).indices
+        boxes = self._decode(xyz[top].float(), reg[top].float(), label[top])
+        keep = nms_rotated(boxes, score[top].float(), r["nms_train" if train else "nms_test"],
+                           max_out=r["post_nms_train" if train else "post_nms_test"])
+        return boxes[keep], score[top][keep], label[top][keep]
+
+    def pool(self, points: torch.Tensor, feat: torch.Tensor, seg: torch.Tensor, rois: torch.Tensor,
+             generator: torch.Generator | None = None):
+        """RoI point pooling of one frame: ``points [N, 3+]``, ``feat [N, C]``, ``seg [N]`` (stage-1
+        score), ``rois [R, 7]`` -> ``(pooled [R, S, 6 + C] in canonical coordinates, empty [R])``."""
+        return pool_roi_points(points[:, :self.in_channels], feat, seg, rois, self.rcnn_cfg, generator)
+
+    # ---------------------------------------------------------------- forward
+    def forward(self, points: torch.Tensor, gt_boxes=None, gt_labels=None):
+        if self.training:
+            if gt_boxes is None or gt_labels is None:
+                raise ValueError("PointRCNN in training mode needs gt_boxes and gt_labels (one tensor per frame)")
+            return self._train_forward(points, list(gt_boxes), list(gt_labels))
+        return self._detect(points)
+
+    def _train_forward(self, points, gt_boxes, gt_labels) -> dict:
+        feat, plug, cls, reg = self._stage1(points)
+        dev = points.device
+        gt_boxes = [g.to(dev, points.dtype).reshape(-1, 7) for g in gt_boxes]
+        gt_labels = [g.to(dev).long().reshape(-1) for g in gt_labels]
+        tg = [point_targets(points[b, :, :3], gt_boxes[b], gt_labels[b], self.rpn_cfg["gt_margin"])
+              for b in range(len(points))]
+        fg, pcls, pbox = (torch.stack(t) for t in zip(*tg))
+        out = rpn_loss(self.coder, self.mean_sizes, self.rpn_cfg, points, cls, reg, fg, pcls, pbox, gt_boxes)
+        out["plugin"] = (self.plugin.loss(plug, fg) * self.plugin_weight if self.plugin is not None
+                         else feat.new_zeros(()))
+        out.update(self._rcnn_loss(points, feat.detach(), cls, reg, gt_boxes, gt_labels))
+        out["loss"] = out["rpn_cls"] + out["rpn_reg"] + out["rcnn_cls"] + out["rcnn_reg"] + out["plugin"]
+        with torch.no_grad():
+            pred = (cls.sigmoid().max(-1).values > 0.5).long()
+            valid = fg >= 0
+            out["seg_correct"] = int(((pred == fg) & valid).sum())
+            out["seg_count"] = int(valid.sum())
+        return out
+
+    # ---------------------------------------------------------------- stage 2, training
+    def _rcnn_loss(self, points, feat, cls, reg, gt_boxes, gt_labels) -> dict:
+        c = self.rcnn_cfg
+        seg = cls.detach().sigmoid().max(-1).values
+        batch = []
+        for b in range(len(points)):
+            boxes, _, labels = self.proposals(points[b, :, :3], cls[b].detach(), reg[b].detach())
+            keep = gt_labels[b] >= 0
+            gt, gl = gt_boxes[b][keep], gt_labels[b][keep]
+            if len(gt):
+                boxes = torch.cat([boxes, jitter_boxes(gt, int(c["gt_jitter"]))])
+                labels = torch.cat([labels, gl.repeat(int(c["gt_jitter"]))])
+            rois, _, iou, matched = sample_rois(boxes, labels, gt, gl, c)
+            pooled, empty = self.pool(points[b], feat[b], seg[b], rois)
+            batch.append((rois, iou, matched, pooled, empty))
+        rois, iou, matched, pooled, empty = (torch.cat(t) for t in zip(*batch))
+        rcls, rreg = self.refine(pooled)
+        return rcnn_loss(self.residual, c, rcls, rreg, rois, iou, matched, empty)
+
+    # ---------------------------------------------------------------- inference
+    @torch.no_grad()
+    def _detect(self, points: torch.Tensor) -> list[dict]:
+        feat, plug, cls, reg = self._stage1(points)
+        seg = cls.sigmoid().max(-1).values
+        gen = torch.Generator(device=points.device).manual_seed(0)
+        frames, pooled_all = [], []
+        for b in range(len(points)):
+            rois, _, labels = self.proposals(points[b, :, :3], cls[b], reg[b])
+            pooled, empty = self.pool(points[b], feat[b], seg[b], rois, gen)
+            frames.append((rois, labels, empty))
+            pooled_all.append(pooled)
+        rcls, rreg = self.refine(torch.cat(pooled_all))
+        dse = plug["dse"].prob if plug is not None and plug.get("dse") is not None else None
+        out, start = [], 0
+        for b, (rois, labels, empty) in enumerate(frames):
+            sl = slice(start, start + len(rois))
+            start += len(rois)
+            out.append(self._postprocess(rois, labels, empty, rcls[sl], rreg[sl]))
+            out[-1]["seg_scores"] = seg[b]
+            out[-1]["dse_scores"] = dse[b] if dse is not None else None
+        return out
+
+    def _postprocess(self, rois, labels, empty, rcls, rreg) -> dict:
+        c = self.rcnn_cfg
+        anchor = canonical_anchors(rois)
+        code = torch.cat([rreg[:, :3], rreg[:, 3:6].clamp(-5.0, 5.0), rreg[:, 6:]], 1).float()  # exp stays finite
+        boxes = boxes_from_canonical(self.residual.decode(code, anchor), rois)
+        boxes = torch.cat([boxes[:, :3], boxes[:, 3:6].clamp_min(0.05), boxes[:, 6:]], 1)
+        scores = rcls.float().sigmoid().masked_fill(empty, 0.0)
+        keep = torch.nonzero(scores >= c["score_thresh"]).squeeze(1)
+        keep = keep[nms_rotated(boxes[keep], scores[keep], c["nms_thresh"], max_out=int(c["max_detections"]))]
+        return {"boxes": boxes[keep], "scores": scores[keep], "labels": labels[keep]}
+
+    # ---------------------------------------------------------------- for `pointenet info`
+    def example_inputs(self, batch: int, training: bool = False):
+        """A synthetic frame per batch element (ground, one car of points) for shape/FLOP reports:
+        ``(points [B, num_points, in_channels],)`` plus, with ``training``, one box and label per frame."""
+        g = torch.Generator().manual_seed(0)
+        n = self.num_points
+        pts = torch.rand(batch, n, self.in_channels, generator=g)
+        pts[..., :3] = pts[..., :3] * torch.tensor([60.0, 40.0, 0.2]) + torch.tensor([0.0, -20.0, -1.8])
+        car = torch.tensor([12.0, 2.0, -0.95, 3.9, 1.6, 1.56, 0.3])
+        m = n // 8
+        local = (torch.rand(batch, m, 3, generator=g) - 0.5) * car[3:6] * 0.95
+        c, s = math.cos(0.3), math.sin(0.3)
+        pts[:, :m, 0] = car[0] + c * local[..., 0] - s * local[..., 1]
+        pts[:, :m, 1] = car[1] + s * local[..., 0] + c * local[..., 1]
+        pts[:, :m, 2] = car[2] + local[..., 2]
+        if not training:
+            return (pts,)
+        return pts, [car[None].clone() for _ in range(batch)], [torch.zeros(1, dtype=torch.long)] * batch
