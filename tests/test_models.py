@@ -42,9 +42,11 @@ def test_output_independent_of_batch_mates():
 def test_spatial_encoding_matches_literal_eq4():
     torch.manual_seed(0)
     enc = SpatialEncoding(6, 12, 1000.0, 100.0).eval()
-    with torch.no_grad():
+    with torch.no_grad():  # every batch-norm tensor away from its initial value
         enc.linear.bn.running_mean.uniform_(-1, 1)
         enc.linear.bn.running_var.uniform_(0.5, 2)
+        enc.linear.bn.weight.uniform_(0.5, 1.5)
+        enc.linear.bn.bias.uniform_(-0.5, 0.5)
     feat, ctr, xyz = torch.rand(2, 30, 6), torch.randint(0, 30, (2, 10)), torch.rand(2, 30, 3)
     nbr = torch.randint(0, 30, (2, 10, 5))
     xyz64 = xyz.double()  # the oracle's PosE in float64 (float32 sines of the offsets lose ~1e-5)
@@ -54,9 +56,11 @@ def test_spatial_encoding_matches_literal_eq4():
     f = torch.relu(lin.bn(lin.linear(cat.reshape(-1, 12))).reshape(2, 10, 5, 12))
     w = pose(offsets, 12, 1000.0, 100.0).float()
     w2 = pose(normalise_offsets(gather(xyz64, nbr) - gather(xyz64, ctr).unsqueeze(-2), "maxabs"), 12, 1000.0, 100.0).float()
+    # PosE's phases reach ~300 rad: the float32 standard deviation of the offsets (relative error
+    # ~4e-8) moves a weight by up to ~1.2e-5, and (f + w) w by up to 2.7e-5 with this affine
     with torch.no_grad():
-        assert torch.allclose(enc(xyz, feat, ctr, nbr), (f + w) * w, atol=1e-5)
-        assert torch.allclose(enc(xyz, feat, ctr, nbr, "maxabs"), (f + w2) * w2, atol=1e-5)
+        assert torch.allclose(enc(xyz, feat, ctr, nbr), (f + w) * w, rtol=0, atol=5e-5)
+        assert torch.allclose(enc(xyz, feat, ctr, nbr, "maxabs"), (f + w2) * w2, rtol=0, atol=5e-5)
 
 
 @pytest.mark.parametrize("branches,aggregation", [

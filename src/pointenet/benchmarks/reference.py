@@ -4,7 +4,11 @@ centre features, PosE permuted to channels-first): the shape classifier and the 
 (PointNet++-style feature propagation, global context, category token). It is the numerical oracle
 of the fast models in ``pointenet.models`` and the baseline of ``pointenet bench``.
 
-Weights come from a fast model (:func:`reference_from`), so both compute with the same numbers.
+Weights come from a fast model (:func:`reference_from`), so both compute with the same numbers;
+:func:`tensor_pairs` lists which tensor of the reference holds which of the fast model's, for
+comparing gradients too, and :func:`perturb_` moves every parameter and buffer of a fast model
+away from its initial value, so that a comparison covers every one of them. Every step follows
+the input's dtype, so a float64 copy of the reference is a float64 oracle.
 """
 
 from __future__ import annotations
@@ -57,14 +61,14 @@ def local_geometry(knn_xyz):
     n = evecs[..., 0]
     sign = torch.where(n.gather(-1, n.abs().argmax(-1, keepdim=True)) < 0, -1.0, 1.0)
     lam = evals.flip(-1).clamp_min(0) + 1e-9
-    return (n * sign).float(), (lam / lam.sum(-1, keepdim=True)).float()
+    return (n * sign).to(knn_xyz.dtype), (lam / lam.sum(-1, keepdim=True)).to(knn_xyz.dtype)
 
 
 def pose_geo(knn_xyz, out_dim, alpha, beta):
     """PosE of [B, 3, G, K] offsets -> [B, out_dim, G, K] (channels-first, as released)."""
     B, _, G, K = knn_xyz.shape
     F = out_dim // 6
-    dim_embed = torch.pow(alpha, torch.arange(F).float() / F)
+    dim_embed = torch.pow(alpha, torch.arange(F, dtype=knn_xyz.dtype) / F)
     div = torch.div(beta * knn_xyz.unsqueeze(-1), dim_embed)
     pe = torch.cat([torch.sin(div), torch.cos(div)], -1)
     return pe.permute(0, 1, 4, 2, 3).contiguous().view(B, out_dim, G, K)
@@ -233,7 +237,7 @@ class RefPartSeg(nn.Module):
             x = fp(xyzs[i + 1], feats[i + 1], xyzs[i], x)
         context = torch.cat([m(f).max(-1, keepdim=True)[0] for m, f in zip(self.global_maps, feats)], dim=1)
         context = self.global_fuse(context)
-        one_hot = nn.functional.one_hot(category.long(), self.num_categories).float().unsqueeze(-1)
+        one_hot = nn.functional.one_hot(category.long(), self.num_categories).to(x.dtype).unsqueeze(-1)
         token = self.category_map(one_hot)
         N = x.shape[-1]
         x = torch.cat([x, context.repeat(1, 1, N), token.repeat(1, 1, N)], dim=1)
@@ -241,17 +245,34 @@ class RefPartSeg(nn.Module):
 
 
 # ---------------------------------------------------------------- weights from the fast model
-def _copy(conv_bn_pair, fast_linear_bn):
-    conv, bn = conv_bn_pair[0], conv_bn_pair[1]
-    conv.weight.copy_(fast_linear_bn.linear.weight.view_as(conv.weight))
-    if conv.bias is not None:
-        conv.bias.copy_(fast_linear_bn.linear.bias)
-    bn.load_state_dict(fast_linear_bn.bn.state_dict())
+Pairs = list[tuple[torch.Tensor, torch.Tensor]]
 
 
-def _copy_res(ref_res, fast_res):
-    _copy(ref_res.net1, fast_res.inner)
-    _copy(ref_res.net2, fast_res.outer)
+def _bn_pairs(ref_bn, fast_bn) -> Pairs:
+    return [(getattr(fast_bn, n), getattr(ref_bn, n))
+            for n in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")]
+
+
+def _linear_pairs(ref_lin, fast_lin) -> Pairs:
+    pairs = [(fast_lin.weight, ref_lin.weight)]
+    return pairs + ([(fast_lin.bias, ref_lin.bias)] if ref_lin.bias is not None else [])
+
+
+def _pairs(conv_bn_pair, fast_linear_bn) -> Pairs:
+    return _linear_pairs(conv_bn_pair[0], fast_linear_bn.linear) + _bn_pairs(conv_bn_pair[1], fast_linear_bn.bn)
+
+
+def _res_pairs(ref_res, fast_res) -> Pairs:
+    return _pairs(ref_res.net1, fast_res.inner) + _pairs(ref_res.net2, fast_res.outer)
+
+
+def tensor_pairs(ref: nn.Module, fast: nn.Module) -> Pairs:
+    """``(fast tensor, reference tensor)`` for every parameter and buffer of ``fast`` that the
+    reference ``ref`` (built by :func:`reference_from`) holds; the reference's convolution
+    weights are the fast linears' weights with a trailing 1 (``view_as`` maps one to the other).
+    Tensors of ``fast`` not listed have no counterpart (the idle branches of ``keep_unused``)."""
+    pairs = _mge_pairs(ref.mge, fast.encoder)
+    return pairs + (_partseg_pairs(ref, fast) if isinstance(ref, RefPartSeg) else _cls_head_pairs(ref, fast))
 
 
 def reference_from(fast: nn.Module) -> nn.Module:
@@ -259,57 +280,97 @@ def reference_from(fast: nn.Module) -> nn.Module:
     ``pointenet-cls`` or ``pointenet-partseg`` with all three geometry branches and MAA."""
     from pointenet.models.pointenet import PointeNetPartSeg
 
+    for fs in fast.encoder.stages:
+        if list(fs.cfg.branches) != ["spatial", "normal", "curvature"] or fs.cfg.aggregation != "maa":
+            raise ValueError("the reference implements the full model (three branches, MAA) only")
     ref = RefPartSeg(fast) if isinstance(fast, PointeNetPartSeg) else RefCls(fast)
     with torch.no_grad():
-        _copy_mge(ref.mge, fast.encoder)
-        if isinstance(ref, RefPartSeg):
-            _copy_partseg(ref, fast)
-        else:
-            _copy_cls_head(ref, fast)
+        for f, r in tensor_pairs(ref, fast):
+            r.copy_(f.view_as(r))
     return ref.train(fast.training)
 
 
-def _copy_partseg(ref, fast):
+def _partseg_pairs(ref, fast) -> Pairs:
+    pairs = []
     for rf, ff in zip(ref.decoder, fast.decoder):
-        _copy(rf.fuse, ff.fuse)
+        pairs += _pairs(rf.fuse, ff.fuse)
         for rb, fb in zip(rf.refine, ff.refine):
-            _copy_res(rb, fb)
+            pairs += _res_pairs(rb, fb)
     for rm, fm in zip(ref.global_maps, fast.global_maps):
-        _copy(rm, fm)
-    _copy(ref.global_fuse, fast.global_fuse)
+        pairs += _pairs(rm, fm)
+    pairs += _pairs(ref.global_fuse, fast.global_fuse)
     for rm, fm in zip(ref.category_map, fast.category_map):
-        _copy(rm, fm)
-    _copy(ref.classifier[0], fast.head[0])
-    out = fast.head[2]
-    ref.classifier[2].weight.copy_(out.weight.view_as(ref.classifier[2].weight))
-    ref.classifier[2].bias.copy_(out.bias)
+        pairs += _pairs(rm, fm)
+    return pairs + _pairs(ref.classifier[0], fast.head[0]) + _linear_pairs(ref.classifier[2], fast.head[2])
 
 
-def _copy_mge(ref_mge, encoder):
-    _copy(ref_mge.raw_point_embed, encoder.embed)
+def _mge_pairs(ref_mge, encoder) -> Pairs:
+    pairs = _pairs(ref_mge.raw_point_embed, encoder.embed)
     for fs, rs in zip(encoder.stages, ref_mge.stages):
-        if list(fs.cfg.branches) != ["spatial", "normal", "curvature"] or fs.cfg.aggregation != "maa":
-            raise ValueError("the reference implements the full model (three branches, MAA) only")
-        _copy(rs.linear1, fs.spatial.linear)
+        pairs += _pairs(rs.linear1, fs.spatial.linear)
         for rb, fb in zip(rs.linear2, fs.blocks):
-            _copy_res(rb, fb)
+            pairs += _res_pairs(rb, fb)
         if rs.surface:
-            _copy(rs.norm_embedding, fs.embed["normal"].embed)
-            _copy(rs.curv_embedding, fs.embed["curvature"].embed)
-            rs.alpha.copy_(fs.aggregate.alpha)
-            rs.beta.copy_(fs.aggregate.beta)
+            pairs += _pairs(rs.norm_embedding, fs.embed["normal"].embed)
+            pairs += _pairs(rs.curv_embedding, fs.embed["curvature"].embed)
+            # MAA's parameters by attribute, wherever the module keeps them
+            pairs += [(fs.aggregate.alpha, rs.alpha), (fs.aggregate.beta, rs.beta)]
             if fs.cfg.maa_tail == "linear":
-                _copy(rs.tail, fs.aggregate.tail)
+                pairs += _pairs(rs.tail, fs.aggregate.tail)
             elif fs.cfg.maa_tail == "residual":
-                _copy_res(rs.tail, fs.aggregate.tail)
+                pairs += _res_pairs(rs.tail, fs.aggregate.tail)
+    return pairs
 
 
-def _copy_cls_head(ref, fast):
+def _cls_head_pairs(ref, fast) -> Pairs:
     heads = [m for m in fast.head if not isinstance(m, nn.Dropout)]
     r_lin = [m for m in ref.classifier if isinstance(m, nn.Linear)]
     r_bn = [m for m in ref.classifier if isinstance(m, nn.BatchNorm1d)]
+    pairs = []
     for i, m in enumerate(heads):
-        lin = m if isinstance(m, nn.Linear) else m.linear
-        r_lin[i].load_state_dict(lin.state_dict())
+        pairs += _linear_pairs(r_lin[i], m if isinstance(m, nn.Linear) else m.linear)
         if not isinstance(m, nn.Linear):
-            r_bn[i].load_state_dict(m.bn.state_dict())
+            pairs += _bn_pairs(r_bn[i], m.bn)
+    return pairs
+
+
+# ---------------------------------------------------------------- trained-like values
+def perturb_(model: nn.Module, seed: int = 0) -> nn.Module:
+    """Every parameter and batch-norm statistic of the fast model ``model`` moved away from its
+    initial value, in place, from a generator seeded with ``seed``; returns ``model``.
+
+    At initial values some terms vanish (MAA's ``alpha = 1``, ``beta = 0`` make eq. 7 a plain
+    sum; batch norm's ``gamma = 1``, ``beta = 0``), so a comparison there cannot tell which
+    branch or affine a parameter belongs to. Here: MAA ``alpha ~ U(0.5, 1.5)``, ``beta ~
+    N(0, 0.5^2)``; batch-norm ``gamma ~ U(0.5, 1.5)``, ``beta ~ N(0, 0.5^2)``, running variance
+    times ``U(0.5, 2)`` and running mean shifted by ``N(0, 0.5^2)`` running standard deviations
+    (so that calibrated statistics stay of the activations' scale); every other parameter times
+    ``U(0.75, 1.25)`` elementwise. (``num_batches_tracked`` counts updates and changes nothing
+    the model computes with its fixed momentum.)
+    """
+    from pointenet.nn.maa import MAA
+
+    g = torch.Generator().manual_seed(seed)
+
+    def uniform(t, lo, hi):
+        return (torch.rand(t.shape, generator=g, dtype=torch.float64) * (hi - lo) + lo).to(t)
+
+    def normal(t, std):
+        return (torch.randn(t.shape, generator=g, dtype=torch.float64) * std).to(t)
+    done = set()
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, MAA):
+                m.alpha.copy_(uniform(m.alpha, 0.5, 1.5))
+                m.beta.copy_(normal(m.beta, 0.5))
+                done |= {id(m.alpha), id(m.beta)}
+            elif isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.weight.copy_(uniform(m.weight, 0.5, 1.5))
+                m.bias.copy_(normal(m.bias, 0.5))
+                m.running_var.mul_(uniform(m.running_var, 0.5, 2.0))
+                m.running_mean.add_(normal(m.running_mean, 0.5) * m.running_var.sqrt())
+                done |= {id(m.weight), id(m.bias)}
+        for p in model.parameters():
+            if id(p) not in done:
+                p.mul_(uniform(p, 0.75, 1.25))
+    return model

@@ -14,7 +14,7 @@ import torch
 
 from ..engine.runtime import allocator_setting, cpu_description
 from ..models import create_model
-from .reference import reference_from
+from .reference import perturb_, reference_from
 
 
 def _median_times(fns: dict[str, Callable[[], None]], repeat: int) -> dict[str, float]:
@@ -47,14 +47,17 @@ def sample_inputs(model: torch.nn.Module, batch: int, generator: torch.Generator
 
 
 def _calibrated(preset: str, device: torch.device) -> torch.nn.Module:
-    """The preset's model with non-trivial batch-norm statistics (a few train-mode passes)."""
+    """The preset's model with batch-norm statistics from a few train-mode passes, then every
+    parameter and statistic perturbed (:func:`~.reference.perturb_`), so that the output
+    comparison covers each of them (at initial values MAA's eq. 7 is a plain sum and batch
+    norm's affine the identity)."""
     torch.manual_seed(0)
     model = create_model(preset=preset).to(device)
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for _ in range(2):
             model(*sample_inputs(model, 8, g, device))
-    return model
+    return perturb_(model, seed=0)
 
 
 def _train_step(model: torch.nn.Module, inputs: tuple[torch.Tensor, ...]) -> Callable[[], None]:
@@ -74,8 +77,8 @@ def _train_step(model: torch.nn.Module, inputs: tuple[torch.Tensor, ...]) -> Cal
 def compare(preset: str = "modelnet40", batch: int = 16, repeat: int = 5,
             device: str = "cpu") -> dict[str, Any]:
     """Latency (batch 1 and ``batch``), throughput, training-step time and output difference of
-    the fast model and the literal reference with the same weights (a classification or
-    part-segmentation preset)."""
+    the fast model and the literal reference with the same (perturbed, :func:`_calibrated`)
+    weights (a classification or part-segmentation preset)."""
     dev = torch.device(device)
     fast = _calibrated(preset, dev).eval()
     ref = reference_from(fast).to(dev).eval()

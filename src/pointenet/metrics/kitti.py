@@ -174,14 +174,8 @@ def _pair_overlaps(d_box2d: np.ndarray, g_box2d: np.ndarray, d_box3d: np.ndarray
 
     a = torch.from_numpy(np.ascontiguousarray(d_box3d[k]))
     b = torch.from_numpy(np.ascontiguousarray(g_box3d[k]))
-    name = "bev_iou" if metric == "bev" else "iou_3d"
-    aligned = getattr(box_ops, name + "_aligned", None)
-    if aligned is not None:
-        iou = aligned(a, b)
-    else:  # the diagonal of the pairwise matrix, in blocks
-        full = getattr(box_ops, name)
-        iou = torch.cat([full(a[s:s + 256], b[s:s + 256]).diagonal() for s in range(0, len(k), 256)])
-    out[k] = iou.detach().cpu().numpy()
+    aligned = box_ops.bev_iou_aligned if metric == "bev" else box_ops.iou_3d_aligned
+    out[k] = aligned(a, b).detach().cpu().numpy()
     return out
 
 

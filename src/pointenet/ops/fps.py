@@ -12,7 +12,7 @@ from ._checks import check_count, check_points, tracing
 BACKENDS = ("auto", "torch", "numpy", "fpsample")
 #: ``auto`` on a CPU takes fpsample (when installed) for clouds of fewer points than this, and
 #: the batched numpy loop for larger ones: fpsample's cost grows with the points per pick, the
-#: loop's is mostly a fixed few microseconds per pick (docs/performance.md, session 9). The
+#: loop's is mostly a fixed few microseconds per pick (measured in docs/performance.md). The
 #: choice depends on the cloud's size only, never on the batch: fpsample may break an exact
 #: distance tie differently, and a cloud's samples must not depend on its batch-mates.
 NUMPY_FROM_POINTS = 8192

@@ -110,7 +110,7 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int,
         max_block: int = DEFAULT_BLOCK) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``k`` points of ``ref`` nearest to each point of ``query``, nearest first.
 
-    The queries are processed in chunks of about :data:`CACHE_BLOCK` distances (at least one query
+    The queries are processed in blocks of about :data:`CACHE_BLOCK` distances (at least one query
     per cloud, and never more than ``max_block`` distances at once), each selected by
     :func:`smallest`. Traced or exported graphs take all queries in one block, so that they hold
     for every batch size.
@@ -136,10 +136,10 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int,
     query, ref = query.detach(), ref.detach()
     # traced: one block (a traced loop would keep the recorded batch's block starts while its
     # block size, computed from B, followed the run's batch, and the blocks would overlap)
-    chunk = M if tracing() else max(1, min(max_block, max(CACHE_BLOCK, B * N)) // max(1, B * N))
+    queries_per_block = M if tracing() else max(1, min(max_block, max(CACHE_BLOCK, B * N)) // max(1, B * N))
     dists, idxs = [], []
-    for start in range(0, M, chunk):
-        d, i = smallest(square_distance(query[:, start:start + chunk], ref), k)
+    for start in range(0, M, queries_per_block):
+        d, i = smallest(square_distance(query[:, start:start + queries_per_block], ref), k)
         dists.append(d)
         idxs.append(i)
     if len(dists) == 1:
