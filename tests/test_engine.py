@@ -175,3 +175,183 @@ def test_cpu_description_reads_the_model_name(monkeypatch):
     assert runtime.cpu_description(info) == f"AMD EPYC 7B12 ({capability})"
     monkeypatch.setattr("platform.processor", lambda: "x86_64-test")
     assert runtime.cpu_description("processor\t: 0\n") == f"x86_64-test ({capability})"
+
+
+# ------------------------------------------------------------------- typed config sections
+
+
+@pytest.mark.parametrize("preset,override,named", [
+    ("synthetic", "train.epoch=3", "train.epochs"),
+    ("synthetic", "data.num_point=64", "data.num_points"),
+    ("synthetic", "model.embed_dimm=16", "model.embed_dim"),
+    ("synthetic", "model.surface_neighbors=[4,2,null,null]", "model.surface_neighbours"),  # a stage key
+    ("synthetic", "trian.epochs=3", "train"),
+    ("synthetic", "epoch=3", "train.epochs"),
+    ("synthetic-parts", "model.decoder_dim=[8,8,8]", "model.decoder_dims"),
+    ("synthetic-parts", "train.miou_protocl=release", "train.miou_protocol"),
+    ("pointnn-synthetic", "model.gama=5", "model.gamma"),
+    ("det-sim", "train.rotate_rang=0.5", "train.rotate_range"),
+    ("det-sim", "data.frame_sed=1", "data.frame_seed"),
+    ("det-sim", "model.plugin_sise=kitti", "model.plugin_size"),
+])
+def test_unknown_override_keys_name_the_closest_valid_key(preset, override, named):
+    """Oracle: the key the typo was meant to be (difflib's closest), in every section and task."""
+    with pytest.raises(ValueError, match="no section|unknown") as err:
+        load_config(preset, overrides=[override])
+    assert named in str(err.value) and override.split("=")[0] in str(err.value)
+
+
+def test_unknown_keys_in_a_yaml_file_name_the_file_and_key(tmp_path):
+    import yaml
+
+    from pointenet.models import load_preset
+
+    for section, key, named in (("train", "epoch", "train.epochs"), ("data", "num_point", "data.num_points"),
+                                ("model", "embed_dims", "model.embed_dim")):
+        cfg = load_preset("synthetic")
+        cfg[section][key] = cfg[section].pop(named.split(".")[1], 3)
+        path = tmp_path / f"{section}.yaml"
+        path.write_text(yaml.safe_dump(cfg))
+        with pytest.raises(ValueError, match="unknown key") as err:
+            load_config(file=str(path))
+        assert str(path) in str(err.value) and f"{section}.{key}" in str(err.value) and named in str(err.value)
+
+
+def test_every_preset_passes_the_strict_check_and_parses():
+    """Each shipped preset, as written, uses only declared keys, and its sections build."""
+    from pointenet.engine.sections import DataSection, TrainSection, model_keys
+    from pointenet.models import list_presets, load_preset
+
+    assert len(list_presets()) >= 14
+    for name in list_presets():
+        raw = load_preset(name)
+        assert load_config(name) == raw
+        assert set(raw["model"]) <= set(model_keys(raw["model"])), name
+        assert DataSection.from_dict(raw["data"]).options() == raw["data"], name
+        train = TrainSection.from_dict(raw["train"])
+        assert all(getattr(train, k) == v for k, v in raw["train"].items()), name
+
+
+def test_data_section_declares_every_loader_option():
+    """The union of the loaders' options (what ``data/spec.py`` passes on) is the data section."""
+    import inspect
+    import re
+
+    from pointenet.data import spec
+    from pointenet.engine.sections import DataSection
+
+    source = inspect.getsource(spec)
+    passed = {k for args in re.findall(r"_pick\(options, ([^)]*)\)", source) for k in re.findall(r'"(\w+)"', args)}
+    passed |= {f"{s}_size" for s in ("train", "val", "test")}
+    assert len(passed) >= 12 and passed <= set(DataSection.keys()), passed - set(DataSection.keys())
+
+
+def test_train_section_defaults_are_the_tasks_defaults():
+    """The section's filled-in defaults change nothing: each task's augmentation with the
+    section's options equals the one with a bare dict, for the same seed."""
+    from pointenet.data.transforms import augment
+    from pointenet.engine.sections import TrainSection
+    from pointenet.tasks.detection import augment_scene
+
+    x = torch.rand(3, 64, 6, generator=torch.Generator().manual_seed(0))
+    names = ["scale_translate", "rotate_z", "shuffle"]
+    bare = augment(x, {"augment": names}, torch.Generator().manual_seed(1))[0]
+    typed = augment(x, TrainSection(augment=names).options(), torch.Generator().manual_seed(1))[0]
+    assert torch.equal(bare, typed)
+    boxes = [torch.rand(2, 7, generator=torch.Generator().manual_seed(2))] * 3
+    scene = ["flip", "rotate", "scale"]
+    a = augment_scene(x[..., :4], boxes, {"augment": scene}, torch.Generator().manual_seed(3))
+    b = augment_scene(x[..., :4], boxes, TrainSection(augment=scene).options(), torch.Generator().manual_seed(3))
+    assert torch.equal(a[0], b[0]) and all(torch.equal(p, q) for p, q in zip(a[1], b[1]))
+    options = TrainSection().options()
+    assert "label_smoothing" not in options and "scale_range" not in options  # task-specific defaults
+
+
+def test_make_optimizer_reads_the_section_with_its_defaults():
+    from pointenet.engine.trainer import make_optimizer, make_scheduler
+
+    params = [torch.nn.Parameter(torch.zeros(2))]
+    opt = make_optimizer(params, {"lr": "3e-3"})  # YAML reads 3e-3 as a string
+    assert isinstance(opt, torch.optim.SGD)
+    group = opt.param_groups[0]
+    assert (group["lr"], group["momentum"], group["weight_decay"]) == (0.003, 0.9, 0.0)
+    sched = make_scheduler(opt, {"lr": 0.003, "epochs": 4, "scheduler": "step", "step_size": 2})
+    assert (sched.step_size, sched.gamma) == (2, 0.5)
+    with pytest.raises(ValueError, match="train.lr"):
+        make_optimizer(params, {})
+    with pytest.raises(ValueError, match="train.momentun.*train.momentum"):
+        make_optimizer(params, {"lr": 0.1, "momentun": 0.5})
+
+
+def test_trainer_rejects_unknown_keys_of_a_python_config(tmp_path):
+    cfg = load_config(overrides=TINY)
+    cfg["train"]["epoch"] = 3
+    with pytest.raises(ValueError, match="train.epochs"):
+        Trainer(cfg, tmp_path, progress=False)
+
+
+# --------------------------------------------------------------------- layering (engine / tasks)
+
+
+def test_no_task_module_imports_the_engine_or_the_command():
+    """``tasks/`` is glue below the engine: no import of ``engine`` or ``cli`` at any depth."""
+    import ast
+
+    import pointenet.tasks
+
+    root = Path(pointenet.tasks.__file__).parent
+    for path in sorted(root.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ""] + [a.name for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                continue
+            assert not any(n.split(".")[0] in ("engine", "cli") or n.startswith(("pointenet.engine", "pointenet.cli"))
+                           for n in names), (path.name, names)
+
+
+def test_the_registry_carries_each_models_task(monkeypatch):
+    from torch import nn
+
+    from pointenet.models import registry
+    from pointenet.tasks import TASK_OF_MODEL, classification, task_for
+
+    assert TASK_OF_MODEL == {"pointenet-cls": "classification", "point-nn": "classification",
+                             "pointenet-partseg": "partseg", "pointrcnn": "detection"}
+    monkeypatch.setattr(registry, "_MODELS", dict(registry._MODELS))
+    monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
+
+    @registry.register_model("my-classifier", task="classification")
+    class Mine(nn.Module):
+        def __init__(self, num_classes: int = 2, width: int = 8):
+            super().__init__()
+
+    assert task_for("my-classifier") == ("classification", classification)
+    assert set(registry.model_options("my-classifier")) == {"num_classes", "width"}
+    with pytest.raises(ValueError, match="cannot be trained"):
+        task_for("pointenet-plugin")
+
+
+def test_old_import_paths_still_work():
+    from pointenet.data.build import build_split as moved_split
+    from pointenet.engine.predict import predict_folder
+    from pointenet.engine.runtime import select_device as moved_device
+    from pointenet.engine.trainer import build_split, data_options, select_device
+    from pointenet.cli.detect_predict import predict_folder as cli_predict
+
+    assert build_split is moved_split and select_device is moved_device and cli_predict is predict_folder
+    assert data_options({"spec": "x", "num_points": 3, "cache": None}) == {"cache": None}
+    assert select_device("cpu") == torch.device("cpu")
+
+
+def test_configuration_page_lists_every_declared_key():
+    from pointenet.engine.sections import DataSection, TrainSection
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "configuration.md").read_text()
+    for section in (DataSection, TrainSection):
+        table = page[page.index(f"## `{section.NAME}:` keys"):]
+        table = table[:table.index("\n## ")]
+        missing = [k for k in section.keys() if f"`{k}`" not in table]
+        assert not missing, (section.NAME, missing)

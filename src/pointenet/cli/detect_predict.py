@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 
-from ..tasks.detection import predict_folder
+from ..engine.predict import predict_folder
 
 __all__ = ["add_parser", "run", "predict_folder"]
 

@@ -31,12 +31,12 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from ..engine.config import load_config
-    from ..tasks import TASK_OF_MODEL
+    from ..models.registry import model_task
 
     if args.preset is None and args.config is None:
         args.preset = DEFAULT_PRESET
     name = load_config(args.preset, args.config, args.overrides)["model"]["name"]
-    if TASK_OF_MODEL.get(name) != "detection":
+    if model_task(name) != "detection":
         raise ValueError(f"'pointenet detect train' trains detectors; {args.preset or args.config} is a "
                          f"{name!r} config (use 'pointenet train')")
     return train.run(args)

@@ -1,8 +1,12 @@
-"""``pointenet train [--config FILE | --preset NAME] [--data SPEC] [key=value ...] --out DIR``."""
+"""``pointenet train [--config FILE | --preset NAME] [--data SPEC] [key=value ...] --out DIR``.
+
+An ``--out`` that already holds a run is refused unless ``--resume`` continues it or
+``--overwrite`` replaces it."""
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from ..engine.config import DEFAULT_PRESET, load_config
@@ -16,8 +20,11 @@ def add_parser(sub) -> None:
     src.add_argument("--preset", help=f"shipped preset (default: {DEFAULT_PRESET})")
     p.add_argument("--data", help="data set spec: synthetic, folder:/path")
     p.add_argument("--out", help="output folder (default: runs/<preset>)")
-    p.add_argument("--resume", nargs="?", const="", metavar="CKPT",
-                   help="resume from CKPT (default: OUT/last.pt)")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", nargs="?", const="", metavar="CKPT",
+                       help="resume from CKPT (default: OUT/last.pt)")
+    again.add_argument("--overwrite", action="store_true",
+                       help="train into an --out that already holds a run, deleting its run files first")
     p.add_argument("--json", action="store_true", help="print the final metrics as one JSON line")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. train.epochs=5")
@@ -31,6 +38,7 @@ def run(args) -> int:
     if args.data:
         cfg.setdefault("data", {})["spec"] = args.data
     out = Path(args.out or Path("runs") / (args.preset or (Path(args.config).stem if args.config else DEFAULT_PRESET)))
+    _check_out(out, resume=args.resume is not None, overwrite=args.overwrite)
     trainer = Trainer(cfg, out, progress=not args.no_progress)
     if args.resume is not None:
         trainer.resume(args.resume or out / "last.pt")
@@ -43,6 +51,21 @@ def run(args) -> int:
     else:
         print(summary_line(metrics, trainer.task.LOG_METRICS) + f"; outputs in {out}")
     return 0
+
+
+def _check_out(out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse an ``out`` that holds a run unless it is resumed or overwritten on purpose; with
+    ``overwrite``, delete its run files (on the main rank only, under torchrun)."""
+    from ..engine.trainer import clear_run, existing_run
+
+    found = existing_run(out)
+    if not found or resume:
+        return
+    if not overwrite:
+        raise ValueError(f"{out} already holds a run ({', '.join(found)}); continue it with --resume, "
+                         f"replace it with --overwrite, or choose another --out")
+    if int(os.environ.get("RANK", "0")) == 0:
+        clear_run(out)
 
 
 def summary_line(metrics: dict, names) -> str:

@@ -11,9 +11,19 @@ from typing import Any
 import torch
 
 from .. import __version__
-from ..models import create_model
+from ..models.registry import create_model
 
 FORMAT = "pointenet-checkpoint-v1"
+
+#: The entries of a checkpoint written by the trainer, and what each holds.
+ENTRIES = {"task": "the task: classification, partseg or detection", "model_config": "the model's config",
+           "config": "the experiment config", "model": "the weights (state dict)",
+           "classes": "the class names", "categories": "the object categories",
+           "parts_of_category": "the part ids of each category", "optimizer": "the optimiser state",
+           "scheduler": "the schedule state", "epoch": "the epochs done", "best": "the best validation score",
+           "rng": "the random states"}
+#: The label entries a checkpoint of each task needs to predict on its own.
+TASK_ENTRIES = {"classification": ("classes",), "partseg": ("categories", "parts_of_category"), "detection": ()}
 
 
 def git_revision() -> str | None:
@@ -55,22 +65,59 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for corrupt files
         raise ValueError(f"checkpoint {path} cannot be read (truncated or not a torch file): {err}") from err
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a pointenet checkpoint (format {FORMAT})")
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"{path} is not a pointenet checkpoint (format {FORMAT}): it holds a "
+                         f"{type(ckpt).__name__}, not a mapping")
+    if ckpt.get("format") != FORMAT:
+        found = f"its format tag is {ckpt['format']!r}" if "format" in ckpt else "it has no format tag"
+        raise ValueError(f"{path} is not a pointenet checkpoint (format {FORMAT}): {found}")
     return ckpt
 
 
+def require(ckpt: dict[str, Any], path: str | Path, *keys: str) -> None:
+    """``ValueError`` naming ``path`` and every entry of ``keys`` the checkpoint lacks."""
+    missing = [k for k in keys if ckpt.get(k) is None]
+    if missing:
+        what = "; ".join(f"{k!r} ({ENTRIES.get(k, 'required')})" for k in missing)
+        raise ValueError(f"checkpoint {path} is incomplete: it has no {what}")
+
+
+def check_for_inference(ckpt: dict[str, Any], path: str | Path) -> None:
+    """``ValueError`` naming ``path`` unless the checkpoint holds what ``eval`` / ``predict`` /
+    ``export`` need: its task, configs, weights and the labels of its task."""
+    require(ckpt, path, "task", "model_config", "config", "model")
+    if ckpt["task"] not in TASK_ENTRIES:
+        raise ValueError(f"checkpoint {path}: unknown task {ckpt['task']!r} (known: {', '.join(TASK_ENTRIES)})")
+    require(ckpt, path, *TASK_ENTRIES[ckpt["task"]])
+    sections = ckpt["config"]
+    missing = [s for s in ("data", "train") if not isinstance(sections, dict) or not isinstance(sections.get(s), dict)]
+    if missing:
+        raise ValueError(f"checkpoint {path}: its 'config' (the experiment config) has no "
+                         f"{' or '.join(missing)} section")
+
+
+def error_detail(err: BaseException) -> str:
+    """The telling line of a loading error (torch's state-dict errors put it second)."""
+    lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
+    return (lines[1] if len(lines) > 1 else lines[0]) if lines else type(err).__name__
+
+
 def model_from_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> torch.nn.Module:
-    """Rebuild the model from the checkpoint's own config and load its weights (eval mode)."""
+    """Rebuild the model from the checkpoint's own config and load its weights (eval mode);
+    ``ValueError`` naming ``path`` when either is missing or they do not fit."""
+    require(ckpt, path, "model_config", "model")
+    if not isinstance(ckpt["model_config"], dict) or "name" not in ckpt["model_config"]:
+        raise ValueError(f"checkpoint {path}: its 'model_config' is not a model config (a mapping with a name)")
     spec = dict(ckpt["model_config"])
     try:
         model = create_model(spec.pop("name"), **spec)
+    except ValueError as err:
+        raise ValueError(f"checkpoint {path}: its 'model_config' does not build a model: {err}") from err
+    try:
         model.load_state_dict(ckpt["model"])
-    except (RuntimeError, KeyError) as err:
-        first = str(err).strip().splitlines()
-        detail = first[1].strip() if len(first) > 1 else (first[0] if first else "")
+    except (RuntimeError, KeyError, TypeError, AttributeError) as err:
         raise ValueError(f"{path}: the weights do not fit the model it describes (written by pointenet "
-                         f"{ckpt.get('version')}, this is {__version__}): {detail}") from err
+                         f"{ckpt.get('version')}, this is {__version__}): {error_detail(err)}") from err
     return model.eval()
 
 
@@ -108,6 +155,8 @@ def open_model(checkpoint: str | None, shipped: str | None = None) -> tuple[torc
             raise ValueError(f"no shipped model {shipped!r}; available: {', '.join(shipped_models()) or 'none'}")
         with resources.as_file(resources.files("pointenet") / "weights" / f"{shipped}.pt") as path:
             ckpt = load_checkpoint(path)
+        check_for_inference(ckpt, shipped)
         return model_from_checkpoint(ckpt, shipped), ckpt, shipped
     ckpt = load_checkpoint(checkpoint)
+    check_for_inference(ckpt, checkpoint)
     return model_from_checkpoint(ckpt, checkpoint), ckpt, str(checkpoint)

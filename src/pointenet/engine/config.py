@@ -1,14 +1,17 @@
-"""Experiment configuration: a preset or YAML file, then ``key=value`` overrides."""
+"""Experiment configuration: a preset or YAML file, then ``key=value`` overrides, every key
+checked against the declared sections (:mod:`pointenet.engine.sections`)."""
 
 from __future__ import annotations
 
 import copy
+import difflib
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from ..models.registry import load_preset
+from .sections import SECTIONS, check_config, section_keys
 
 DEFAULT_PRESET = "synthetic"
 
@@ -17,7 +20,10 @@ def load_config(preset: str | None = None, file: str | None = None,
                 overrides: list[str] = ()) -> dict[str, Any]:
     """The experiment config: ``file`` if given, else ``preset`` (default: the embedded synthetic
     job), with dotted ``key=value`` overrides applied (values parsed as YAML, e.g.
-    ``train.epochs=5``, ``model.surface_neighbours=[16,8,null,null]``)."""
+    ``train.epochs=5``, ``model.surface_neighbours=[16,8,null,null]``).
+
+    An unknown section or key, in the file or in an override, is a ``ValueError`` naming it and
+    the closest valid keys."""
     if file is not None:
         path = Path(file)
         if not path.is_file():
@@ -31,8 +37,10 @@ def load_config(preset: str | None = None, file: str | None = None,
     else:
         cfg = load_preset(preset or DEFAULT_PRESET)
     cfg = copy.deepcopy(cfg)
+    check_config(cfg, f"config file {file}: " if file is not None else f"preset {preset or DEFAULT_PRESET}: ")
     for item in overrides:
         apply_override(cfg, item)
+        check_config(cfg, f"override {item!r}: ")
     return cfg
 
 
@@ -56,8 +64,25 @@ def apply_override(cfg: dict[str, Any], item: str) -> None:
 
 
 def _section_of(cfg: dict[str, Any], key: str) -> str:
+    """The section of a bare override key: the one section that holds it, else the one that
+    declares it."""
     hits = [s for s, v in cfg.items() if isinstance(v, dict) and key in v]
-    if len(hits) != 1:
-        where = "several sections" if hits else "no section"
-        raise ValueError(f"override key {key!r} is in {where}; write it as section.key (e.g. train.{key})")
-    return hits[0]
+    if not hits:
+        hits = [s for s in SECTIONS if key in _declared(cfg, s)]
+    if len(hits) == 1:
+        return hits[0]
+    if hits:
+        raise ValueError(f"override key {key!r} is in several sections ({', '.join(hits)}); "
+                         f"write it as section.key (e.g. {hits[0]}.{key})")
+    pairs = [(s, k) for s in SECTIONS for k in _declared(cfg, s)]
+    close = difflib.get_close_matches(key, [k for _, k in pairs], n=3, cutoff=0.6)
+    names = [f"{s}.{k}" for s, k in pairs if k in close]
+    hint = f"; did you mean {' or '.join(names)}?" if names else ""
+    raise ValueError(f"override key {key!r} is in no section{hint} (keys are written section.key=value)")
+
+
+def _declared(cfg: dict[str, Any], section: str) -> list[str]:
+    try:
+        return section_keys(section, cfg)
+    except ValueError:  # no valid model name: model keys unknown
+        return []

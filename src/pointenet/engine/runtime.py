@@ -1,4 +1,6 @@
-"""Process-level tuning for CPU runs."""
+"""Process-level settings: the device to run on, and the CPU allocator's tuning.
+
+Imports nothing of the package (``torch`` only inside functions), so any layer may use it."""
 
 from __future__ import annotations
 
@@ -10,6 +12,22 @@ import sys
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
 _INT_MAX = 2**31 - 1  # mallopt takes a C int: a larger value must not wrap (1 << 40 wraps to 0)
 _setting = {"allocator": "default"}
+
+
+def select_device(name: str = "auto") -> torch.device:
+    """The ``torch.device`` of ``train.device`` / ``--device``: ``auto`` (CUDA when available),
+    ``cpu``, ``cuda`` or ``cuda:N``; ``ValueError`` when CUDA is asked for but absent."""
+    import torch
+
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"device {name!r} is not a device; use auto, cpu, cuda or cuda:N") from err
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"train.device={name!r} but CUDA is not available; use train.device=cpu")
+    return device
 
 
 def tune_allocator() -> bool:

@@ -16,13 +16,34 @@ import yaml
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from ..data.spec import build_dataset
+from ..data.build import build_split, data_options, points_per_cloud
 from ..models import create_model
-from ..tasks import task_for
 from ..nn.layers import sync_batchnorm
-from .checkpoint import load_checkpoint, save_checkpoint
+from ..tasks import task_for
+from .checkpoint import error_detail, load_checkpoint, model_from_checkpoint, require, save_checkpoint
 from .distributed import (all_reduce_sum, barrier, broadcast_from_main, init_distributed,
                           shard_rows)
+from .runtime import select_device
+from .sections import TrainSection, check_config
+
+# build_split / data_options (pointenet.data.build) and select_device (pointenet.engine.runtime)
+# are also importable from here, where they were first defined.
+__all__ = ["Trainer", "seed_everything", "make_optimizer", "make_scheduler", "existing_run", "clear_run",
+           "RUN_FILES", "build_split", "data_options", "select_device"]
+
+#: What :meth:`Trainer.fit` writes into its folder: a folder holding any of these holds a run.
+RUN_FILES = ("config.yaml", "last.pt", "best.pt", "log.csv", "metrics.json", "curves.png")
+
+
+def existing_run(out: str | Path) -> list[str]:
+    """The run files (:data:`RUN_FILES`) already in ``out``; empty when it holds no run."""
+    return [name for name in RUN_FILES if (Path(out) / name).exists()]
+
+
+def clear_run(out: str | Path) -> None:
+    """Delete the run files of ``out`` (nothing else in it)."""
+    for name in RUN_FILES:
+        (Path(out) / name).unlink(missing_ok=True)
 
 
 def seed_everything(seed: int) -> torch.Generator:
@@ -33,35 +54,34 @@ def seed_everything(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def make_optimizer(params, cfg: dict[str, Any]) -> torch.optim.Optimizer:
-    name, lr, wd = cfg.get("optimizer", "sgd").lower(), float(cfg["lr"]), float(cfg.get("weight_decay", 0.0))
+def _section(cfg: TrainSection | dict[str, Any]) -> TrainSection:
+    return cfg if isinstance(cfg, TrainSection) else TrainSection.from_dict(cfg)
+
+
+def make_optimizer(params, cfg: TrainSection | dict[str, Any]) -> torch.optim.Optimizer:
+    """The optimiser of a ``train`` section (``optimizer``, ``lr``, ``weight_decay``, ``momentum``)."""
+    t = _section(cfg)
+    t.require("lr")
+    name = t.optimizer.lower()
     if name == "sgd":
-        return torch.optim.SGD(params, lr=lr, momentum=float(cfg.get("momentum", 0.9)), weight_decay=wd)
+        return torch.optim.SGD(params, lr=t.lr, momentum=t.momentum, weight_decay=t.weight_decay)
     if name == "adam":
-        return torch.optim.Adam(params, lr=lr, weight_decay=wd)
+        return torch.optim.Adam(params, lr=t.lr, weight_decay=t.weight_decay)
     if name == "adamw":
-        return torch.optim.AdamW(params, lr=lr, weight_decay=wd)
+        return torch.optim.AdamW(params, lr=t.lr, weight_decay=t.weight_decay)
     raise ValueError(f"unknown optimizer {name!r}; choose sgd, adam or adamw")
 
 
-def make_scheduler(opt: torch.optim.Optimizer, cfg: dict[str, Any]):
-    name, epochs = cfg.get("scheduler", "cosine"), int(cfg["epochs"])
-    if name == "cosine":
-        return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=float(cfg.get("min_lr", 0.0)))
-    if name == "step":
-        return torch.optim.lr_scheduler.StepLR(opt, step_size=int(cfg.get("step_size", 40)),
-                                               gamma=float(cfg.get("gamma", 0.5)))
-    raise ValueError(f"unknown scheduler {name!r}; choose cosine or step")
-
-
-def select_device(name: str = "auto") -> torch.device:
-    """``train.device``: ``auto`` (CUDA when available), ``cpu``, ``cuda`` or ``cuda:N``."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"train.device={name!r} but CUDA is not available; use train.device=cpu")
-    return device
+def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainSection | dict[str, Any]):
+    """The learning-rate schedule of a ``train`` section (``scheduler``, ``epochs``, ``min_lr``,
+    ``step_size``, ``gamma``), stepped once per epoch."""
+    t = _section(cfg)
+    t.require("epochs")
+    if t.scheduler == "cosine":
+        return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=t.epochs, eta_min=t.min_lr)
+    if t.scheduler == "step":
+        return torch.optim.lr_scheduler.StepLR(opt, step_size=t.step_size, gamma=t.gamma)
+    raise ValueError(f"unknown scheduler {t.scheduler!r}; choose cosine or step")
 
 
 AMP_DTYPES = {"off": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -72,20 +92,12 @@ def _loader(ds, batch_size: int, shuffle: bool, generator=None, collate=None) ->
                       collate_fn=collate)
 
 
-def data_options(data_cfg: dict[str, Any]) -> dict[str, Any]:
-    """The loader options of a config's ``data`` section (everything but ``spec`` and ``num_points``)."""
-    return {k: v for k, v in data_cfg.items() if k not in ("spec", "num_points")}
-
-
-def build_split(cfg: dict[str, Any], split: str, spec: str | None = None):
-    d = cfg["data"]
-    n = int(d.get("num_points", cfg["model"].get("num_points", 1024)))
-    return build_dataset(spec or d["spec"], split, n, seed=int(cfg["train"].get("seed", 0)), **data_options(d))
-
-
 class Trainer:
-    """Trains a model as the config says (the task follows from the model: classification or part
-    segmentation) and writes ``out/{config.yaml, last.pt, best.pt, log.csv, metrics.json}``.
+    """Trains a model as the config says (the task follows from the model: classification, part
+    segmentation or detection) and writes ``out/{config.yaml, last.pt, best.pt, log.csv, metrics.json}``.
+
+    The config is checked first (an unknown key is a ``ValueError``); its ``train`` section is
+    read as a :class:`~pointenet.engine.sections.TrainSection` (``self.train``).
 
     Under ``torchrun`` it trains data-parallel (see :mod:`pointenet.engine.distributed`); on CUDA
     ``train.amp: bf16 | fp16`` turns on mixed precision (ignored on CPU).
@@ -93,9 +105,11 @@ class Trainer:
 
     def __init__(self, cfg: dict[str, Any], out: str | Path, progress: bool = True):
         self.cfg, self.out = cfg, Path(out)
-        t, d = cfg.setdefault("train", {}), cfg.setdefault("data", {})
-        t.setdefault("seed", 0)
-        self.device = select_device(str(t.get("device", "auto")))
+        check_config(cfg)
+        cfg.setdefault("train", {}).setdefault("seed", 0)
+        cfg.setdefault("data", {})
+        self.train = t = TrainSection.from_dict(cfg["train"])
+        self.device = select_device(t.device)
         self.dist = init_distributed(self.device)
         if self.device.type == "cuda" and self.dist.enabled:
             self.device = torch.device("cuda", self.dist.local_rank)
@@ -103,26 +117,22 @@ class Trainer:
         self.progress = progress and self.dist.is_main
         self.task_name, self.task = task_for(cfg["model"]["name"])
         self.collate = getattr(self.task, "collate", None)  # variable-size batches (detection)
-        self.generator = seed_everything(int(t["seed"]))
+        self.generator = seed_everything(t.seed)
         self.train_set, self.val_set = build_split(cfg, "train"), build_split(cfg, "val")
-        spec = dict(cfg["model"], **self.task.model_args(self.train_set))
-        spec["num_points"] = int(d.get("num_points", spec.get("num_points", 1024)))
+        spec = dict(cfg["model"], **self.task.model_args(self.train_set), num_points=points_per_cloud(cfg))
         cfg["model"] = spec
         self.model = create_model(**spec).to(self.device)
         self.training_free = not any(p.requires_grad for p in self.model.parameters())
         self.opt = self.sched = None
         if self.training_free:  # Point-NN: one pass over the training set fills its memory
-            t["epochs"] = 1
+            cfg["train"]["epochs"] = t.epochs = 1
         else:
             self.opt = make_optimizer(self.model.parameters(), t)
             self.sched = make_scheduler(self.opt, t)
-        self.rows = shard_rows(int(t["batch_size"]), self.dist) if self.dist.enabled else slice(None)
-        self.net = self._parallel(bool(t.get("sync_bn", True)))
-        amp = t.get("amp", "off")
-        amp = "off" if amp in (False, None) else str(amp)  # YAML reads a bare `off` as False
-        if amp not in AMP_DTYPES:
-            raise ValueError(f"train.amp={amp!r}; choose off, bf16 or fp16")
-        self.amp = AMP_DTYPES[amp] if self.device.type == "cuda" else None
+        t.require("batch_size")
+        self.rows = shard_rows(t.batch_size, self.dist) if self.dist.enabled else slice(None)
+        self.net = self._parallel(t.sync_bn)
+        self.amp = AMP_DTYPES[t.amp] if self.device.type == "cuda" else None
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp is torch.float16)
         self.key = f"val_{self.task.PRIMARY}"
         self.log_fields = (["epoch", "lr", "train_loss", "train_acc"]
@@ -136,7 +146,8 @@ class Trainer:
         sync_batchnorm(self.model, sync_bn)
         ids = [self.device.index] if self.device.type == "cuda" else None
         # The presets allocate surface branches they never use (keep_unused, as released).
-        unused = bool(self.cfg["train"].get("find_unused_parameters", self.cfg["model"].get("keep_unused", False)))
+        unused = self.train.find_unused_parameters
+        unused = bool(self.cfg["model"].get("keep_unused", False) if unused is None else unused)
         return torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids, find_unused_parameters=unused)
 
     def state(self) -> dict[str, Any]:
@@ -148,30 +159,39 @@ class Trainer:
                 "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state()}}
 
     def resume(self, path: str | Path) -> None:
+        """Continue from a checkpoint of this run (``last.pt``): weights, optimiser, schedule,
+        epoch, best score, history and random states; ``ValueError`` naming the file and what
+        is missing or does not fit."""
         ckpt = load_checkpoint(path)
-        if ckpt.get("model_config") != self.cfg["model"]:
+        require(ckpt, path, "model_config", "model", "epoch", "best", "rng",
+                *(("optimizer", "scheduler") if self.opt is not None else ()))
+        if ckpt["model_config"] != self.cfg["model"]:
             raise ValueError(f"cannot resume from {path}: it was trained with a different model config")
-        self.model.load_state_dict(ckpt["model"])
-        if self.opt is not None:
-            self.opt.load_state_dict(ckpt["optimizer"])
-            self.sched.load_state_dict(ckpt["scheduler"])
-        self.epoch, self.best = int(ckpt["epoch"]), dict(ckpt["best"])
-        self.history = list(ckpt.get("history", []))
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        self.generator.set_state(ckpt["rng"]["generator"])
+        try:
+            self.model.load_state_dict(ckpt["model"])
+            if self.opt is not None:
+                self.opt.load_state_dict(ckpt["optimizer"])
+                self.sched.load_state_dict(ckpt["scheduler"])
+            self.epoch, self.best = int(ckpt["epoch"]), dict(ckpt["best"])
+            self.history = list(ckpt.get("history", []))
+            torch.set_rng_state(ckpt["rng"]["torch"])
+            self.generator.set_state(ckpt["rng"]["generator"])
+        except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as err:
+            raise ValueError(f"cannot resume from {path}: its training state does not fit this run "
+                             f"(the weights, optimiser or random states): {error_detail(err)}") from err
 
     def fit(self, stop_after: int | None = None) -> dict[str, Any]:
         """Train to ``train.epochs`` (or stop early after epoch ``stop_after``, leaving a resumable
         ``last.pt``), then evaluate ``best.pt``."""
-        t, main = self.cfg["train"], self.dist.is_main
+        t, main = self.train, self.dist.is_main
         log = self.out / "log.csv"
         if main:
             self.out.mkdir(parents=True, exist_ok=True)
             (self.out / "config.yaml").write_text(yaml.safe_dump(self.cfg, sort_keys=False))
             self._write_log(log)  # on resume: exactly the epochs the checkpoint holds
-        bs = int(t["batch_size"])
+        bs = t.batch_size
         val_loader = _loader(self.val_set, bs, False, collate=self.collate)
-        while self.epoch < int(t["epochs"]):
+        while self.epoch < t.epochs:
             self.history.append(self._epoch(_loader(self.train_set, bs, True, self.generator, self.collate), val_loader))
             if main:
                 save_checkpoint(self.out / "last.pt", self.state())
@@ -201,7 +221,7 @@ class Trainer:
         """Fill a training-free model's feature memory with the training set (no augmentation);
         with ``train.gamma_grid``, choose its similarity sharpness on the validation split."""
         self.model.memorize(*self._encode_all(train_loader, "memory"))
-        grid = self.cfg["train"].get("gamma_grid")
+        grid = self.train.gamma_grid
         if grid:
             gamma = self.model.select_gamma(*self._encode_all(val_loader, "gamma"), list(grid))
             self.cfg["model"]["gamma"] = gamma
@@ -209,19 +229,20 @@ class Trainer:
                 tqdm.write(f"gamma {gamma:g} (best validation accuracy over train.gamma_grid)")
 
     def _epoch(self, train_loader, val_loader) -> dict[str, Any]:
-        t, start = self.cfg["train"], time.time()
+        t, start = self.train, time.time()
         if self.training_free:
-            self._memorize(_loader(self.train_set, int(t["batch_size"]), False), val_loader)
+            self._memorize(_loader(self.train_set, t.batch_size, False), val_loader)
             self.epoch += 1
             return self._after_epoch(val_loader, 0.0, 0.0, 0, 1, start)
         self.model.train()
         lr = self.opt.param_groups[0]["lr"]
         total, correct, seen = 0.0, 0, 0
-        bar = tqdm(train_loader, desc=f"epoch {self.epoch + 1}/{t['epochs']}", disable=not self.progress,
+        bar = tqdm(train_loader, desc=f"epoch {self.epoch + 1}/{t.epochs}", disable=not self.progress,
                    leave=False)
+        options = t.options()  # the section as the task's mapping; unset keys take the task's defaults
         for batch in bar:
             with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
-                loss, ok, n = self.task.training_loss(self.net, batch, t, self.generator, self.rows)
+                loss, ok, n = self.task.training_loss(self.net, batch, options, self.generator, self.rows)
             self._check_finite(loss)
             self.opt.zero_grad(set_to_none=True)
             self.scaler.scale(loss).backward()
@@ -262,16 +283,13 @@ class Trainer:
         return row
 
     def _eval_options(self, final: bool = False) -> dict[str, Any]:
-        t = self.cfg["train"]
-        opts = {"protocol": t.get("miou_protocol", "pointnet2"), "seed": int(t["seed"])}
+        opts = {"protocol": self.train.miou_protocol, "seed": self.train.seed}
         if final:
-            opts["voting"] = int(t.get("voting", 0))
+            opts["voting"] = self.train.voting
         return opts
 
     def finish(self) -> dict[str, Any]:
         """Evaluate ``best.pt`` on the test split (when the data set has one) and write metrics.json."""
-        from .checkpoint import model_from_checkpoint
-
         best = model_from_checkpoint(load_checkpoint(self.out / "best.pt"), self.out / "best.pt").to(self.device)
         metrics = {"task": self.task_name, "best_epoch": self.best["epoch"], "epochs": self.epoch,
                    **{k: v for k, v in self.best.items() if k != "epoch"},
@@ -281,7 +299,7 @@ class Trainer:
         except ValueError:
             test = None
         if test is not None:
-            loader = _loader(test, int(self.cfg["train"]["batch_size"]), False, collate=self.collate)
+            loader = _loader(test, self.train.batch_size, False, collate=self.collate)
             res = self.task.evaluate(best, loader, test,
                                      **self._eval_options(final=True))
             metrics.update({f"test_{m}": res[m] for m in self.task.LOG_METRICS})

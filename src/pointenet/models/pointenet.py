@@ -18,7 +18,7 @@ def _encoder(features, embed_dim, k, reducers, dim_expansion, blocks, surface_ne
                surface_neighbours, **stage_kwargs)
 
 
-@register_model("pointenet-cls")
+@register_model("pointenet-cls", task="classification")
 class PointeNetCls(nn.Module):
     """PointeNet shape classifier: MGE, global max + mean pooling, a 3-layer MLP head.
 
@@ -107,7 +107,7 @@ class Decoder(nn.ModuleList):
         return x
 
 
-@register_model("pointenet-partseg")
+@register_model("pointenet-partseg", task="partseg")
 class PointeNetPartSeg(nn.Module):
     """PointeNet part segmenter: MGE encoder, feature-propagation decoder, global context and a
     category token (one-hot object category), per-point head.

@@ -18,7 +18,7 @@ from .inputs import check_input
 from .registry import register_model
 
 
-@register_model("point-nn")
+@register_model("point-nn", task="classification")
 class PointNN(nn.Module):
     """Non-parametric classifier.
 

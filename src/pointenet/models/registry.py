@@ -9,22 +9,58 @@ from __future__ import annotations
 from importlib import resources
 from typing import Any, Callable
 
+import dataclasses
+import inspect
+
 import yaml
 from torch import nn
 
 _MODELS: dict[str, Callable[..., nn.Module]] = {}
+_TASKS: dict[str, str | None] = {}
 
 
-def register_model(name: str):
-    """Class decorator adding a model to the registry under ``name``."""
+def register_model(name: str, task: str | None = None):
+    """Class decorator adding a model to the registry under ``name``; ``task`` is what
+    ``pointenet train`` trains it for (``classification``, ``partseg`` or ``detection``; None: a
+    building block that is not trained on its own)."""
     def wrap(cls):
         _MODELS[name] = cls
+        _TASKS[name] = task
         return cls
     return wrap
 
 
 def list_models() -> list[str]:
     return sorted(_MODELS)
+
+
+def model_task(name: str) -> str | None:
+    """The task a registered model is trained for (None: not trainable on its own)."""
+    if name not in _MODELS:
+        raise ValueError(f"unknown model {name!r}; available: {', '.join(list_models())}")
+    return _TASKS[name]
+
+
+#: Fields of :class:`~pointenet.nn.mge.StageConfig` that MGE sets stage by stage (from the model's
+#: per-stage lists and its widths), hence no ``model:`` keys of their own.
+_PER_STAGE = ("in_dim", "out_dim", "blocks", "surface_neighbours")
+
+
+def model_options(name: str) -> dict[str, Any]:
+    """The ``model:`` keys of a registered model with their defaults: its constructor's keyword
+    arguments, and, where it passes ``**stage_kwargs`` on to every MGE stage, the fields of
+    :class:`~pointenet.nn.mge.StageConfig` (``inspect.Parameter.empty``: no default)."""
+    from ..nn import StageConfig
+
+    if name not in _MODELS:
+        raise ValueError(f"unknown model {name!r}; available: {', '.join(list_models())}")
+    options: dict[str, Any] = {}
+    for p in inspect.signature(_MODELS[name]).parameters.values():
+        if p.kind is inspect.Parameter.VAR_KEYWORD and p.name == "stage_kwargs":
+            options.update((f.name, f.default) for f in dataclasses.fields(StageConfig) if f.name not in _PER_STAGE)
+        elif p.kind is not inspect.Parameter.VAR_KEYWORD:
+            options[p.name] = p.default
+    return options
 
 
 def list_presets() -> list[str]:
@@ -41,11 +77,18 @@ def load_preset(name: str) -> dict[str, Any]:
     return yaml.safe_load(text)
 
 
-def create_model(name: str | None = None, preset: str | None = None, **kwargs) -> nn.Module:
+def create_model(name: str | None = None, preset: str | None = None, pretrained: bool = False,
+                 **kwargs) -> nn.Module:
     """Build a registered model from a preset, keyword arguments, or both (kwargs win).
 
-    ``create_model(preset="modelnet40")`` takes the model name from the preset.
+    ``create_model(preset="modelnet40")`` takes the model name from the preset;
+    ``create_model("modelnet10", pretrained=True)`` is the shipped model of that name, in eval mode
+    with its labels attached (:func:`~pointenet.models.pretrained.load_pretrained`).
     """
+    if pretrained:
+        from .pretrained import load_pretrained
+
+        return load_pretrained(preset or name, **kwargs)
     args: dict[str, Any] = {}
     if preset is not None:
         spec = dict(load_preset(preset)["model"])

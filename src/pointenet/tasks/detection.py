@@ -1,5 +1,6 @@
 """3D object detection (PointRCNN + PointeNet): the batch, scene augmentation, the training loss,
-KITTI AP_R40 evaluation, and writing KITTI result files.
+detections as KITTI annotations, and KITTI AP_R40 evaluation (``pointenet detect predict`` writes
+the result files of a whole split).
 
 Metrics (AP in percent, KITTI devkit semantics, :func:`pointenet.metrics.kitti.kitti_eval`):
 ``car_3d_{easy,moderate,hard}`` (Car 3D AP_R40), ``ped_3d_moderate``, ``cyc_3d_moderate``,
@@ -12,7 +13,6 @@ and of the plug-in's DSE (``dse_iou``; -1 without DSE).
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -252,52 +252,3 @@ def evaluate(model: nn.Module, loader, dataset, progress: bool = False, **_) -> 
     for key in LOG_METRICS:
         out.setdefault(key, 0.0)
     return out
-
-
-# --------------------------------------------------------------------------------------------
-# result files
-
-
-def predict_folder(checkpoint: str | Path, data_spec: str | None, out_dir: str | Path, split: str = "val",
-                   bev_dir: str | Path | None = None, batch_size: int = 1, progress: bool = False,
-                   device: str = "auto") -> dict[str, Any]:
-    """Detect every frame of ``split`` of ``data_spec`` (default: the checkpoint's own data) with a
-    trained checkpoint and write one KITTI result file per frame into ``out_dir``
-    (``<frame_id>.txt``, 16 columns with the score; empty when nothing is detected), and optionally
-    a bird's-eye-view PNG per frame into ``bev_dir``.
-
-    Returns ``{"frames", "detections", "out", "frame_ids", "label_dir"}`` (``label_dir``: the
-    split's ``label_2`` folder when the data are a labelled KITTI tree, else None; evaluate with
-    :func:`pointenet.metrics.kitti.evaluate_folder(label_dir, out, frame_ids)`).
-    """
-    from torch.utils.data import DataLoader
-
-    from ..data.kitti import write_detections
-    from ..engine.checkpoint import load_checkpoint, model_from_checkpoint
-    from ..engine.trainer import build_split, select_device
-
-    ckpt = load_checkpoint(checkpoint)
-    if ckpt.get("task") != "detection":
-        raise ValueError(f"{checkpoint}: not a detection checkpoint (task {ckpt.get('task')!r})")
-    model = model_from_checkpoint(ckpt, checkpoint).to(select_device(device))
-    ds = build_split(ckpt["config"], split, data_spec)
-    loader = DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if bev_dir is not None:
-        Path(bev_dir).mkdir(parents=True, exist_ok=True)
-    ids, total = [], 0
-    for frame, boxes, names, scores, _ in predict(model, loader, progress):
-        fid = str(frame["frame_id"])
-        write_detections(out_dir / f"{fid}.txt", boxes, names, scores, frame["calib"], frame["image_size"])
-        ids.append(fid)
-        total += len(boxes)
-        if bev_dir is not None:
-            from ..engine.plots import bev_png
-
-            bev_png(Path(bev_dir) / f"{fid}.png", frame["points"], frame["gt_boxes"], boxes,
-                    title=f"{fid}: {len(boxes)} detections (red), ground truth (green)")
-    kitti = getattr(ds, "kitti", None)
-    label_dir = kitti.label_dir if kitti is not None and kitti.has_labels else None
-    return {"frames": len(ids), "detections": total, "out": str(out_dir), "frame_ids": ids,
-            "label_dir": str(label_dir) if label_dir else None}
