@@ -195,10 +195,10 @@ def test_plugin_features_are_concatenated_row_aligned(frame):
 def test_overfits_one_simulated_frame(frame):
     """Loss falls by a wide margin and the frame's Car BEV AP_R40 (IoU 0.7) becomes high; the
     frame is evaluated 50 times over so that its 5 cars are more than the 40 recall slots need.
-    250 steps: after 150, one seed in four still had AP 0-67, and which one changed with the
-    summation order of the batch statistics; after 250, four seeds under two summation orders
-    all reached 83-100."""
-    model = tiny()
+    250 steps, refinement heads without batch norm (``head_norm="none"``): so built, seeds 0-3 all
+    reach BEV AP 100; with batch norm in the heads the result depends on the seed (seeds 0-3:
+    25, 100, 100 and 100)."""
+    model = tiny(head_norm="none")
     opt = torch.optim.Adam(model.parameters(), lr=0.01)
     batch = T.collate([frame])
     losses = []

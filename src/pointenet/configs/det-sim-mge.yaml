@@ -10,6 +10,8 @@ model:
   plugin: mge
   plugin_size: slim
   plugin_weight: 1.0
+  box_coder: bin       # stage-1 box code: bin (PointRCNN) or residual (sin / cos heading)
+  head_norm: bn        # stage-2 refinement network: bn or none
   backbone:
     npoints: [1024, 256, 64, 16]
     radii: [[0.2, 1.0], [1.0, 2.0], [2.0, 4.0], [4.0, 8.0]]
@@ -26,6 +28,7 @@ model:
     post_nms_train: 64
     pre_nms_test: 1024
     post_nms_test: 50
+    beta: 1.0          # smooth-L1 beta of the stage-1 box regression
   rcnn:
     num_points: 128
     local_dim: 32
@@ -41,6 +44,7 @@ data:
   val_size: 40
   test_size: 100
   frame_seed: 0
+  sampling: far        # points kept per frame: far (PointRCNN), random or stratified
   cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
 train:
   epochs: 3

@@ -11,14 +11,23 @@ Every item is a dict::
     calib        Calibration
     image_size   (height, width)
 
-Point sampling (:func:`sample_points`, PointRCNN's rule with a cap): points within the camera's
-field of view are kept; when there are more than ``num_points``, the points farther than ``far``
-metres (planar range, 40 m) are kept -- at most ``far_fraction`` (1/2) of the budget, drawn at
-random when there are more -- and the near ones are drawn at random without replacement to fill
-the rest (distant objects have few points to spare); when there are fewer, all points are kept and
-random ones repeated. PointRCNN keeps every far point (its 16,384-point budget holds them all);
-the cap matters for small budgets: a 4,096-point frame would otherwise be up to 60 % far points,
-and at 2,048 points some frames would have no near point left at all.
+Point sampling (:func:`sample_points`, option ``sampling``): points within the camera's field of
+view are kept; when there are more than ``num_points``:
+
+- ``far`` (default; PointRCNN's rule with a cap): the points farther than ``far`` metres (planar
+  range, 40 m) are kept -- at most ``far_fraction`` (1/2) of the budget, drawn at random when
+  there are more -- and the near ones are drawn at random without replacement to fill the rest
+  (distant objects have few points to spare). PointRCNN keeps every far point (its 16,384-point
+  budget holds them all); the cap matters for small budgets: a 4,096-point frame would otherwise
+  be up to 60 % far points, and at 2,048 points some frames would have no near point left at all.
+  The price is a density cliff at ``far``: objects just inside it keep a smaller share of their
+  points than objects just beyond it.
+- ``random``: a uniform random subset without replacement; every point is kept with the same
+  probability ``num_points / N``, at any range.
+- ``stratified``: the same share of every 10 m band of planar range (largest remainders), each
+  band's points drawn at random: density proportional to the full frame's in every band, exactly.
+
+When there are fewer points than ``num_points``, all points are kept and random ones repeated.
 
 Training frames are re-sampled at every access (a different subset each epoch); validation and
 test frames always get the same subset (seeded by the frame index).
@@ -34,36 +43,65 @@ import numpy as np
 
 from .kitti import Calibration, KittiDetection, fov_mask
 
-__all__ = ["sample_points", "SimulatedScenes", "KittiScenes", "SPLIT_CODES", "FAR_RANGE"]
+__all__ = ["sample_points", "SimulatedScenes", "KittiScenes", "SPLIT_CODES", "FAR_RANGE", "SAMPLINGS"]
 
-#: Points beyond this planar range (metres) are always kept by :func:`sample_points`.
+#: Points beyond this planar range (metres) are always kept by :func:`sample_points` (rule ``far``).
 FAR_RANGE = 40.0
+#: Point-sampling rules of :func:`sample_points`.
+SAMPLINGS = ("far", "random", "stratified")
+#: Width (metres of planar range) of the bands of the ``stratified`` rule.
+BAND_WIDTH = 10.0
 #: Frame ``i`` of split ``s`` of the simulated set is ``simulate_frame((frame_seed, SPLIT_CODES[s], i))``.
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 _ANN_KEYS = ("name", "truncated", "occluded", "alpha", "bbox", "dimensions", "location", "rotation_y", "score")
 
 
 def sample_points(points: np.ndarray, num_points: int, rng: np.random.Generator,
-                  far: float = FAR_RANGE, far_fraction: float = 0.5) -> np.ndarray:
+                  far: float = FAR_RANGE, far_fraction: float = 0.5, rule: str = "far") -> np.ndarray:
     """Indices ``int64 [num_points]`` into ``points [N, 3+]`` (``N >= 1``), in random order.
 
-    More points than ``num_points``: the points at planar range ``>= far`` (all of them, or a
-    random ``far_fraction`` of the budget when they are more) plus a random subset of the near
-    ones filling the rest. Fewer: every point once, then random repeats.
+    More points than ``num_points``, by ``rule``: ``far``, the points at planar range ``>= far``
+    (all of them, or a random ``far_fraction`` of the budget when they are more) plus a random
+    subset of the near ones filling the rest; ``random``, a uniform random subset; ``stratified``,
+    the same share of every :data:`BAND_WIDTH` band of planar range. Fewer: every point once, then
+    random repeats.
     """
+    if rule not in SAMPLINGS:
+        raise ValueError(f"sampling={rule!r}; choose one of {', '.join(SAMPLINGS)}")
     n = len(points)
     if n == 0:
         raise ValueError("cannot sample points from an empty frame (no LiDAR point in the camera view)")
     if n <= num_points:
         extra = rng.choice(n, num_points - n, replace=True) if num_points > n else np.zeros(0, np.int64)
         choice = np.concatenate([np.arange(n), extra])
+    elif rule == "random":
+        choice = rng.choice(n, num_points, replace=False)
+    elif rule == "stratified":
+        choice = _stratified(np.hypot(points[:, 0], points[:, 1]), num_points, rng)
     else:
-        rng_xy = np.hypot(points[:, 0], points[:, 1])
-        far_idx, near_idx = np.flatnonzero(rng_xy >= far), np.flatnonzero(rng_xy < far)
-        n_far = min(len(far_idx), max(int(num_points * far_fraction), num_points - len(near_idx)))
-        far_idx = rng.choice(far_idx, n_far, replace=False) if n_far < len(far_idx) else far_idx
-        choice = np.concatenate([far_idx, rng.choice(near_idx, num_points - n_far, replace=False)])
+        choice = _far_first(np.hypot(points[:, 0], points[:, 1]), num_points, rng, far, far_fraction)
     return rng.permutation(choice).astype(np.int64)
+
+
+def _far_first(range_xy: np.ndarray, num_points: int, rng: np.random.Generator, far: float,
+               far_fraction: float) -> np.ndarray:
+    """PointRCNN's rule (capped): ``num_points`` indices into ``range_xy [N]``, ``N > num_points``."""
+    far_idx, near_idx = np.flatnonzero(range_xy >= far), np.flatnonzero(range_xy < far)
+    n_far = min(len(far_idx), max(int(num_points * far_fraction), num_points - len(near_idx)))
+    far_idx = rng.choice(far_idx, n_far, replace=False) if n_far < len(far_idx) else far_idx
+    return np.concatenate([far_idx, rng.choice(near_idx, num_points - n_far, replace=False)])
+
+
+def _stratified(range_xy: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    """``num_points`` indices into ``range_xy [N]`` (``N > num_points``): each band of planar range
+    keeps ``num_points / N`` of its points, rounded by largest remainders, drawn at random."""
+    band = np.floor(range_xy / BAND_WIDTH).astype(np.int64)
+    bands, inverse, counts = np.unique(band, return_inverse=True, return_counts=True)
+    quota = counts * (num_points / len(range_xy))
+    take = np.floor(quota).astype(np.int64)
+    take[np.argsort(take - quota)[:num_points - take.sum()]] += 1      # largest remainders first
+    return np.concatenate([rng.choice(np.flatnonzero(inverse == k), take[k], replace=False)
+                           for k in range(len(bands))])
 
 
 class _Scenes:
@@ -71,10 +109,12 @@ class _Scenes:
 
     classes = ("Car", "Pedestrian", "Cyclist")
 
-    def __init__(self, split: str, num_points: int, seed: int):
+    def __init__(self, split: str, num_points: int, seed: int, sampling: str = "far"):
         if num_points < 1:
             raise ValueError(f"num_points must be positive, got {num_points}")
-        self.split, self.num_points, self.seed = split, int(num_points), int(seed)
+        if sampling not in SAMPLINGS:
+            raise ValueError(f"data.sampling={sampling!r}; choose one of {', '.join(SAMPLINGS)}")
+        self.split, self.num_points, self.seed, self.sampling = split, int(num_points), int(seed), sampling
         self.train = split == "train"
         self._rng = np.random.default_rng([self.seed, 7])
         self._frames: dict[int, dict] = {}
@@ -94,7 +134,7 @@ class _Scenes:
     def __getitem__(self, index: int) -> dict:
         f = self.frame(index)
         rng = self._rng if self.train else np.random.default_rng([self.seed, 11, index])
-        idx = sample_points(f["points"], self.num_points, rng)
+        idx = sample_points(f["points"], self.num_points, rng, rule=self.sampling)
         return dict(f, points=f["points"][idx])
 
 
@@ -109,14 +149,14 @@ class SimulatedScenes(_Scenes):
     frames come from disjoint seeds. ``cache``: optional folder where generated frames are stored
     (``.npz``, about 0.3 MB each) and read back by later runs (the simulator takes about half a
     second per frame); ``"auto"`` is ``$XDG_CACHE_HOME/pointenet/simulated`` (default
-    ``~/.cache/pointenet/simulated``).
+    ``~/.cache/pointenet/simulated``). ``sampling``: the rule of :func:`sample_points`.
     """
 
     def __init__(self, split: str = "train", size: Optional[int] = None, num_points: int = 16384,
-                 seed: int = 0, frame_seed: int = 0, cache: Optional[str] = None):
+                 seed: int = 0, frame_seed: int = 0, cache: Optional[str] = None, sampling: str = "far"):
         if split not in SPLIT_CODES:
             raise ValueError(f"unknown split {split!r} for the simulated data set; choose train, val or test")
-        super().__init__(split, num_points, seed)
+        super().__init__(split, num_points, seed, sampling)
         default = {"train": 200, "val": 50, "test": 50}[split]
         self.size = int(default if size is None else size)
         if self.size < 1:
@@ -175,11 +215,12 @@ class KittiScenes(_Scenes):
     train and val are the same frames, say so when you report numbers); ``test`` reads
     ``ImageSets/test.txt`` of ``training/`` (a labelled test split you carved out) and is refused
     otherwise; ``training`` / ``testing`` take a whole folder (``testing`` has no labels: predict only).
+    ``sampling``: the rule of :func:`sample_points`.
     """
 
     def __init__(self, root: str, split: str = "train", num_points: int = 16384, seed: int = 0,
-                 image_size=None):
-        super().__init__(split, num_points, seed)
+                 image_size=None, sampling: str = "far"):
+        super().__init__(split, num_points, seed, sampling)
         root = Path(root)
         folder, imageset = self._resolve(root, split)
         self.kitti = KittiDetection(root, folder, imageset=imageset, image_size=image_size)

@@ -72,7 +72,7 @@ def _scenes(kind: str, root: str, split: str, num_points: int, seed: int, option
     from .scenes import KittiScenes, SimulatedScenes
     if kind == "simulated":
         return SimulatedScenes(split, options.get(f"{split}_size"), num_points, seed,
-                               **_pick(options, "frame_seed", "cache"))
+                               **_pick(options, "frame_seed", "cache", "sampling"))
     if not root:
         raise ValueError("data spec 'kitti' needs a path: kitti:/path/to/root")
-    return KittiScenes(root, split, num_points, seed, **_pick(options, "image_size"))
+    return KittiScenes(root, split, num_points, seed, **_pick(options, "image_size", "sampling"))

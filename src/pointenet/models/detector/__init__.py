@@ -10,14 +10,17 @@ as the PointeNet paper uses it (§4, Tab. 4 and 7), rebuilt from our ops:
    :class:`~pointenet.models.scene.PointeNetPlugin` on the same points; its ``features`` are
    concatenated to the backbone's, row by row, before both stages, and its DSE loss is added.
 3. **Stage 1** (proposals): per point, class logits (sigmoid focal loss, one per class; the
-   foreground score is the largest) and a bin-based box
-   (:class:`~pointenet.models.detector.coders.BinBasedCoder`, the class's mean size); the boxes
-   of the best scoring points go through rotated NMS to a fixed number of proposals.
+   foreground score is the largest) and a box: bin-based
+   (:class:`~pointenet.models.detector.coders.BinBasedCoder`, ``box_coder="bin"``) or residual
+   against a box of the class's mean size on the point, heading as sin / cos
+   (:class:`~pointenet.models.detector.coders.ResidualCoder`, ``box_coder="residual"``); the
+   boxes of the best scoring points go through rotated NMS to a fixed number of proposals.
 4. **Stage 2** (refinement): points inside each enlarged proposal are pooled with their features,
    reflectance, stage-1 score and depth, transformed into the proposal's canonical frame (origin
    at its centre, x along its heading), and a small PointNet regresses a residual box
    (:class:`~pointenet.models.detector.coders.ResidualCoder` against the proposal) and a
-   confidence trained to the proposal's 3D IoU with its ground truth.
+   confidence trained to the proposal's 3D IoU with its ground truth; ``head_norm`` (``bn`` or
+   ``none``) sets the normalisation of this network.
 
 Multi-class: Car, Pedestrian and Cyclist share one network; stage 1 has one logit per class, the
 arg-max class picks the mean size of the box coder, and a proposal keeps its class in stage 2.
@@ -29,7 +32,8 @@ DSE foreground probability, or None). In training mode, ``forward(points, gt_box
 (one ``[M_b, 7]`` / ``[M_b]`` tensor per frame; label -1 marks objects of other types, ignored)
 returns a dict of scalar losses (``loss`` the total) and ``seg_correct`` / ``seg_count`` (stage-1
 point accuracy). Joint end-to-end training; as in OpenPCDet, stage 2 sees detached proposals
-and features, and the ground-truth boxes, jittered, are added to its proposals while training.
+and features, and the ground-truth boxes, jittered in their own frames (centre noise along each box's length,
+width and height), are added to its proposals while training.
 
 Files by role: ``backbone.py`` (PointNet++ MSG backbone; its grouping op is
 :mod:`pointenet.ops.grouping`), ``coders.py`` (the box codes and the bin-based loss),
@@ -41,11 +45,11 @@ Files by role: ``backbone.py`` (PointNet++ MSG backbone; its grouping op is
 from .backbone import KITTI_BACKBONE, PointNet2Backbone, Propagation, SetAbstraction
 from .canonical import boxes_from_canonical, boxes_to_canonical, canonical_transform
 from .coders import BinBasedCoder, ResidualCoder
-from .detector import CLASSES, MEAN_SIZES, PLUGINS, RCNN_DEFAULTS, RPN_DEFAULTS, PointRCNN
+from .detector import BOX_CODERS, CLASSES, MEAN_SIZES, PLUGINS, RCNN_DEFAULTS, RPN_DEFAULTS, PointRCNN
 from .heads import RefineNet, sample_roi_points
 from .targets import point_targets
 
-__all__ = ["PointRCNN", "CLASSES", "MEAN_SIZES", "PLUGINS", "KITTI_BACKBONE", "RPN_DEFAULTS", "RCNN_DEFAULTS",
-           "PointNet2Backbone", "SetAbstraction", "Propagation", "RefineNet", "BinBasedCoder", "ResidualCoder",
-           "canonical_transform", "boxes_to_canonical", "boxes_from_canonical", "point_targets",
+__all__ = ["PointRCNN", "CLASSES", "MEAN_SIZES", "PLUGINS", "BOX_CODERS", "KITTI_BACKBONE", "RPN_DEFAULTS",
+           "RCNN_DEFAULTS", "PointNet2Backbone", "SetAbstraction", "Propagation", "RefineNet", "BinBasedCoder",
+           "ResidualCoder", "canonical_transform", "boxes_to_canonical", "boxes_from_canonical", "point_targets",
            "sample_roi_points"]

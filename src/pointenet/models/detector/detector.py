@@ -24,12 +24,14 @@ CLASSES = ("Car", "Pedestrian", "Cyclist")
 #: Mean (l, w, h) per class, metres (KITTI's, as OpenPCDet's PointRCNN).
 MEAN_SIZES = {"Car": (3.9, 1.6, 1.56), "Pedestrian": (0.8, 0.6, 1.73), "Cyclist": (1.76, 0.6, 1.73)}
 PLUGINS = ("none", "mge", "mge_dse", "mge_dse_nod")
+#: Box codes of stage 1: PointRCNN's bins, or residuals against a mean-size box on the point.
+BOX_CODERS = ("bin", "residual")
 
 #: Defaults of stage 1 (``rpn``) and stage 2 (``rcnn``); PointRCNN / OpenPCDet values.
 RPN_DEFAULTS = dict(head_dim=128, loc_scope=3.0, loc_bin_size=0.5, num_heading_bin=12, gt_margin=0.2,
                     pre_nms_train=9000, post_nms_train=512, pre_nms_test=9000, post_nms_test=100,
                     nms_train=0.8, nms_test=0.85, focal_alpha=0.25, focal_gamma=2.0, size_weight=3.0,
-                    reg_weight=1.0)
+                    reg_weight=1.0, beta=1.0)
 RCNN_DEFAULTS = dict(pool_margin=1.0, num_points=512, local_dim=128, merge_dim=128, mlps=(128, 256, 512),
                      head_dims=(256, 256), roi_per_image=128, fg_ratio=0.5, reg_fg_thresh=0.55,
                      cls_fg_thresh=0.6, cls_bg_thresh=0.45, gt_jitter=4, depth_norm=70.0, score_thresh=0.1,
@@ -59,16 +61,24 @@ class PointRCNN(nn.Module):
         plugin_size: ``kitti`` or ``slim`` (:data:`~pointenet.models.scene.SCENE_SIZES`).
         plugin_args: more :class:`~pointenet.models.scene.PointeNetPlugin` arguments.
         plugin_weight: weight of the plug-in's DSE loss.
-        rpn, rcnn: stage options (:data:`RPN_DEFAULTS`, :data:`RCNN_DEFAULTS`).
+        rpn, rcnn: stage options (:data:`RPN_DEFAULTS`, :data:`RCNN_DEFAULTS`); ``rpn["beta"]`` and
+            ``rcnn["beta"]`` are the smooth-L1 betas of the two stages' box regressions.
+        box_coder: stage 1's box code, ``bin`` (:class:`BinBasedCoder`, PointRCNN) or ``residual``
+            (:class:`ResidualCoder` with a sin / cos heading, against a box of the class's mean
+            size and yaw 0 centred on the point).
+        head_norm: normalisation in the stage-2 refinement network, ``bn`` or ``none``.
     """
 
     def __init__(self, classes=CLASSES, mean_sizes: dict | None = None, in_channels: int = 4,
                  num_points: int = 16384, backbone: dict | None = None, plugin: str = "none",
                  plugin_size: str = "kitti", plugin_args: dict | None = None, plugin_weight: float = 1.0,
-                 rpn: dict | None = None, rcnn: dict | None = None):
+                 rpn: dict | None = None, rcnn: dict | None = None, box_coder: str = "bin",
+                 head_norm: str = "bn"):
         super().__init__()
         if plugin not in PLUGINS:
             raise ValueError(f"unknown plugin {plugin!r}; choose one of {PLUGINS}")
+        if box_coder not in BOX_CODERS:
+            raise ValueError(f"unknown box_coder {box_coder!r}; choose one of {BOX_CODERS}")
         self.classes, self.in_channels, self.num_points = list(classes), int(in_channels), int(num_points)
         sizes = dict(MEAN_SIZES, **(mean_sizes or {}))
         missing = [c for c in self.classes if c not in sizes]
@@ -83,13 +93,15 @@ class PointRCNN(nn.Module):
             self.plugin = PointeNetPlugin(plugin, size=plugin_size, in_channels=in_channels, **(plugin_args or {}))
         feat = self.feature_dim
         r = self.rpn_cfg
-        self.coder = BinBasedCoder(r["loc_scope"], r["loc_bin_size"], r["num_heading_bin"])
+        self.box_coder = box_coder
+        self.coder = (BinBasedCoder(r["loc_scope"], r["loc_bin_size"], r["num_heading_bin"]) if box_coder == "bin"
+                      else ResidualCoder(encode_angle_by_sincos=True))
         self.residual = ResidualCoder()
         self.cls_head = mlp_head(feat, [r["head_dim"]], len(self.classes))
         nn.init.constant_(self.cls_head[-1].bias, -math.log(99.0))   # focal-loss prior 0.01
         self.reg_head = mlp_head(feat, [r["head_dim"]], self.coder.code_size)
         c = self.rcnn_cfg
-        self.refine = RefineNet(feat, c["local_dim"], c["merge_dim"], c["mlps"], c["head_dims"])
+        self.refine = RefineNet(feat, c["local_dim"], c["merge_dim"], c["mlps"], c["head_dims"], norm=head_norm)
 
     @property
     def feature_dim(self) -> int:
@@ -123,7 +135,13 @@ class PointRCNN(nn.Module):
         return feat, plug, self.cls_head(feat), self.reg_head(feat)
 
     def _decode(self, xyz: torch.Tensor, reg: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-        boxes = self.coder.decode(xyz, reg, self.mean_sizes[labels])
+        """Stage-1 boxes ``[N, 7]`` of points ``xyz [N, 3]`` from their codes ``reg [N, code]`` and
+        classes ``labels [N]`` (which pick the mean size)."""
+        if isinstance(self.coder, ResidualCoder):
+            code = torch.cat([reg[:, :3], reg[:, 3:6].clamp(-5.0, 5.0), reg[:, 6:]], 1)   # exp stays finite
+            boxes = self.coder.decode(code, self.coder.anchors_from_points(xyz, self.mean_sizes[labels]))
+        else:
+            boxes = self.coder.decode(xyz, reg, self.mean_sizes[labels])
         return torch.cat([boxes[:, :3], boxes[:, 3:6].clamp_min(0.1), boxes[:, 6:]], 1)
 
     @torch.no_grad()

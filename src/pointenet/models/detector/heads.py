@@ -6,9 +6,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ...nn.layers import LinearBN
 from ...ops.boxes import enlarge_boxes, points_in_boxes
-from .blocks import mlp_head, shared_mlp
+from .blocks import linear_act, mlp_head, shared_mlp
 from .canonical import canonical_transform
 
 
@@ -48,18 +47,20 @@ class RefineNet(nn.Module):
     The 6 local channels (canonical xyz, reflectance, stage-1 score, depth) go through an MLP to
     ``local_dim``, are concatenated with the point features and merged to ``merge_dim``; a shared MLP
     (``mlps``) and a max-pool over the points give the RoI feature; two heads output the confidence
-    logit and the residual box code.
+    logit and the residual box code. ``norm``: ``bn`` (batch norm in every hidden layer) or
+    ``none`` (no normalisation: in training mode too, each RoI's output depends on its points only).
 
     Shapes: ``[R, S, 6 + feat_dim]`` -> ``(cls [R], reg [R, code_size])``.
     """
 
-    def __init__(self, feat_dim: int, local_dim: int, merge_dim: int, mlps, head_dims, code_size: int = 7):
+    def __init__(self, feat_dim: int, local_dim: int, merge_dim: int, mlps, head_dims, code_size: int = 7,
+                 norm: str = "bn"):
         super().__init__()
-        self.local = shared_mlp([6, local_dim, local_dim])
-        self.merge = LinearBN(local_dim + feat_dim, merge_dim)
-        self.point = shared_mlp([merge_dim, *mlps])
-        self.cls = mlp_head(mlps[-1], head_dims, 1)
-        self.reg = mlp_head(mlps[-1], head_dims, code_size)
+        self.local = shared_mlp([6, local_dim, local_dim], norm)
+        self.merge = linear_act(local_dim + feat_dim, merge_dim, norm)
+        self.point = shared_mlp([merge_dim, *mlps], norm)
+        self.cls = mlp_head(mlps[-1], head_dims, 1, norm)
+        self.reg = mlp_head(mlps[-1], head_dims, code_size, norm)
         self.feat_dim = feat_dim
 
     def forward(self, x: torch.Tensor):

@@ -15,11 +15,11 @@ from .coders import BinBasedCoder, ResidualCoder
 from .targets import flat_box_index
 
 
-def rpn_loss(coder: BinBasedCoder, mean_sizes: torch.Tensor, cfg: dict, points, cls, reg, fg, pcls, pbox,
-             gt_boxes) -> dict:
+def rpn_loss(coder: BinBasedCoder | ResidualCoder, mean_sizes: torch.Tensor, cfg: dict, points, cls, reg, fg, pcls,
+             pbox, gt_boxes) -> dict:
     """Stage-1 losses of a batch: ``rpn_cls`` (sigmoid focal loss per class over the points not
-    ignored, normalised by the foreground count) and ``rpn_reg`` (the bin-based loss on the
-    foreground points).
+    ignored, normalised by the foreground count) and ``rpn_reg`` (:func:`point_reg_loss` on the
+    foreground points, times ``reg_weight``).
 
     Shapes: ``points [B, N, 3+]``, ``cls [B, N, K]``, ``reg [B, N, code]``, ``fg / pcls / pbox
     [B, N]`` (:func:`~.targets.point_targets`), ``gt_boxes``: one ``[M_b, 7]`` per frame,
@@ -33,9 +33,21 @@ def rpn_loss(coder: BinBasedCoder, mean_sizes: torch.Tensor, cfg: dict, points, 
     if len(b) == 0:
         return {"rpn_cls": rpn_cls, "rpn_reg": reg.sum() * 0.0}
     boxes = torch.cat(gt_boxes)[flat_box_index(pbox, gt_boxes)[b, i]]
-    targets = coder.encode(points[b, i, :3], boxes, mean_sizes[pcls[b, i]])
-    rpn_reg = coder.loss(reg[b, i], targets, size_weight=cfg["size_weight"])["loss"] * cfg["reg_weight"]
-    return {"rpn_cls": rpn_cls, "rpn_reg": rpn_reg}
+    rpn_reg = point_reg_loss(coder, cfg, points[b, i, :3], reg[b, i], boxes, mean_sizes[pcls[b, i]])
+    return {"rpn_cls": rpn_cls, "rpn_reg": rpn_reg * cfg["reg_weight"]}
+
+
+def point_reg_loss(coder: BinBasedCoder | ResidualCoder, cfg: dict, xyz: torch.Tensor, reg: torch.Tensor,
+                   boxes: torch.Tensor, mean_size: torch.Tensor) -> torch.Tensor:
+    """Stage-1 box loss of foreground points ``xyz [F, 3]`` with codes ``reg [F, code]`` for their
+    boxes ``boxes [F, 7]`` (class mean sizes ``mean_size [F, 3]``): the bin-based loss
+    (:meth:`BinBasedCoder.loss`, ``size_weight``), or for a :class:`ResidualCoder` the smooth-L1
+    summed over the code against a mean-size, yaw-0 box on the point; both with ``cfg["beta"]``."""
+    if isinstance(coder, BinBasedCoder):
+        targets = coder.encode(xyz, boxes, mean_size)
+        return coder.loss(reg, targets, size_weight=cfg["size_weight"], beta=cfg["beta"])["loss"]
+    target = coder.encode(boxes, coder.anchors_from_points(xyz, mean_size))
+    return F.smooth_l1_loss(reg, target.to(reg.dtype), beta=cfg["beta"], reduction="none").sum(1).mean()
 
 
 def rcnn_loss(residual: ResidualCoder, cfg: dict, rcls, rreg, rois, iou, matched, empty) -> dict:

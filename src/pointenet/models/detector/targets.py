@@ -43,11 +43,17 @@ def flat_box_index(pbox: torch.Tensor, gt_boxes) -> torch.Tensor:
 
 
 def jitter_boxes(boxes: torch.Tensor, n: int) -> torch.Tensor:
-    """``n`` noisy copies of each box ``[M, 7]`` -> ``[M * n, 7]`` (centre noise 0.1 of the size,
-    log-size noise 0.05, yaw noise 0.1 rad; drawn from the global generator)."""
+    """``n`` noisy copies of each box ``[M, 7]`` -> ``[M * n, 7]``, drawn from the global generator.
+
+    Centre noise in the box's own frame: 0.1 of its length along its heading, 0.1 of its width
+    across it, 0.1 of its height along z (rotated by the yaw into the LiDAR frame); log-size noise
+    0.05, yaw noise 0.1 rad."""
     b = boxes.repeat(n, 1)
     noise = torch.randn_like(b)
-    centre = b[:, :3] + noise[:, :3] * 0.1 * b[:, 3:6]
+    local = noise[:, :3] * 0.1 * b[:, 3:6]                       # (along l, along w, along h)
+    c, s = torch.cos(b[:, 6]), torch.sin(b[:, 6])
+    shift = torch.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c, local[:, 2]], 1)
+    centre = b[:, :3] + shift
     size = b[:, 3:6] * torch.exp(0.05 * noise[:, 3:6])
     return torch.cat([centre, size, b[:, 6:] + 0.1 * noise[:, 6:]], 1)
 
