@@ -131,7 +131,8 @@ def test_partseg_train_eval_predict_on_synthetic_parts(capsys, tmp_path):
     np.save(tmp_path / "obj.npy", pts)
     name = ["table", "lamp", "mushroom", "rocket"][cat]
     code, text, _ = run(capsys, "predict", "--checkpoint", str(out / "best.pt"), str(tmp_path / "obj.npy"),
-                        "--category", name, "--save-labels", str(tmp_path / "labels"), "--json")
+                        "--category", name, "--save-labels", str(tmp_path / "labels"), "--json",
+                        "--columns", "xyz+normals")
     line = json.loads(text)
     labels = np.loadtxt(line["labels"], dtype=int)
     parts = {0: [0, 1], 1: [2, 3, 4], 2: [5, 6], 3: [7, 8, 9]}[cat]
@@ -139,6 +140,10 @@ def test_partseg_train_eval_predict_on_synthetic_parts(capsys, tmp_path):
     assert sum(line["parts"].values()) == 128
     code, _, err = run(capsys, "predict", "--checkpoint", str(out / "best.pt"), str(tmp_path / "obj.npy"))
     assert code == 2 and "--category" in err
+    for cols in ([], ["--columns", "xyz+rgb"], ["--columns", "xyz+nrm"]):  # columns 3:6 not normals: refused
+        code, _, err = run(capsys, "predict", "--checkpoint", str(out / "best.pt"), str(tmp_path / "obj.npy"),
+                           "--category", name, *cols)
+        assert code == 2 and "--columns" in err and "Traceback" not in err, err
     if __import__("importlib").util.find_spec("matplotlib"):
         code, text, _ = run(capsys, "eval", "--checkpoint", str(out / "best.pt"), "--plots", str(tmp_path / "r"),
                             "--per-class", "--json")
@@ -261,17 +266,208 @@ def test_shipped_modelnet10_predicts_out_of_the_box(capsys, tmp_path):
                              "table", "toilet"]
 
 
-def test_shipped_modelnet10_evaluates_a_modelnet10_tree(capsys, tmp_path, modelnet10):
-    _shipped_or_skip()
-    import shutil
+# How far below its own recorded validation OA the shipped model may score on the same shapes:
+# the figure is recomputed here from the same files and weights, so only a change in the
+# evaluation path (reading, resampling, normalisation, the network) can move it; 0.03 is 12 of
+# the 399 shapes.
+SHIPPED_OA_MARGIN = 0.03
 
-    for cls in sorted(p.name for p in modelnet10.iterdir() if p.is_dir()):
-        (tmp_path / cls / "test").mkdir(parents=True)
-        for f in sorted((modelnet10 / cls / "train").glob("*.pcd"))[-3:]:
-            shutil.copy(f, tmp_path / cls / "test" / f.name)
-    code, text, err = run(capsys, "eval", "--model", "modelnet10", "--data", f"folder:{tmp_path}", "--split", "test",
+
+def test_shipped_modelnet10_evaluates_its_validation_shapes_near_its_card(capsys, modelnet10):
+    """``eval --model modelnet10 --split val`` on the held-out shapes the model card names (10 %
+    of each class of ``train``, seed 0; never trained on), against the validation OA stored in the
+    checkpoint, the figure ``docs/results.md`` reports."""
+    _shipped_or_skip()
+    from pathlib import Path
+
+    from pointenet.data.spec import build_dataset
+    from pointenet.engine.checkpoint import open_model
+
+    _, ckpt, _ = open_model(None, "modelnet10")
+    card_oa = float(ckpt["best"]["val_oa"])
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    assert f"{card_oa:.3f}" in (docs / "results.md").read_text()
+    val = build_dataset(f"folder:{modelnet10}", "val", 512, seed=0)
+    train = build_dataset(f"folder:{modelnet10}", "train", 512, seed=0)
+    assert not {f for f, _ in val.items} & {f for f, _ in train.items}
+    assert f"seed 0, {len(val)} shapes" in (docs / "model-cards" / "modelnet10.md").read_text()
+    assert int(ckpt["config"]["train"].get("seed", 0)) == 0  # eval carves val with the training seed
+    code, text, err = run(capsys, "eval", "--model", "modelnet10", "--data", f"folder:{modelnet10}", "--split", "val",
                           "--json")
     res = json.loads(text)
     assert code == 0, err
-    assert res["samples"] == 30 and {"oa", "macc"} <= set(res)
-    assert res["oa"] > 0.5  # ten classes: chance is 0.1
+    assert res["samples"] == len(val)
+    assert res["oa"] >= card_oa - SHIPPED_OA_MARGIN, (res["oa"], card_oa)
+
+
+# ------------------------------------------------------------------ a run folder is not overwritten
+
+
+def _snapshot(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+#: A detection job of seconds (the det-sim preset on 1,024-point frames, 2 training frames, 1 epoch).
+TINY_DET = ["data.num_points=1024", "data.train_size=2", "data.val_size=1", "data.test_size=1", "data.cache=null",
+            "train.epochs=1", "train.batch_size=2"]
+
+
+@pytest.mark.parametrize("command", [["train"], ["detect", "train"]])
+def test_train_refuses_an_out_that_holds_a_run(capsys, tiny_run, command):
+    """A second ``train`` into the same folder (``make run`` twice) changes nothing and says how
+    to go on: resume, overwrite on purpose, or another folder."""
+    from conftest import TINY
+
+    before = _snapshot(tiny_run)
+    extra = TINY if command == ["train"] else TINY_DET
+    code, _, err = run(capsys, *command, "--out", str(tiny_run), "--no-progress", *extra)
+    assert code == 2 and str(tiny_run) in err and "--resume" in err and "--overwrite" in err, err
+    assert _snapshot(tiny_run) == before
+
+
+def test_make_run_twice_refuses_the_second_time(capsys, tmp_path, monkeypatch):
+    """``make run`` is ``pointenet train`` with no --out: ``runs/synthetic`` under the working folder."""
+    from conftest import TINY
+
+    monkeypatch.chdir(tmp_path)
+    run_dir = tmp_path / "runs" / "synthetic"
+    run_dir.mkdir(parents=True)
+    (run_dir / "log.csv").write_text("epoch,lr\n1,0.1\n")
+    code, _, err = run(capsys, "train", "--no-progress", *TINY)
+    assert code == 2 and "runs/synthetic" in err and "--overwrite" in err
+    assert (run_dir / "log.csv").read_text() == "epoch,lr\n1,0.1\n" and len(list(run_dir.iterdir())) == 1
+
+
+def test_overwrite_replaces_the_run_files_only(capsys, tmp_path):
+    from conftest import TINY
+
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("config.yaml", "log.csv", "best.pt"):
+        (out / name).write_text("old")
+    (out / "metrics.json").write_text('{"old": 1}')
+    (out / "notes.txt").write_text("mine")
+    code, text, err = run(capsys, "train", "--out", str(out), "--overwrite", "--no-progress", "--json",
+                          *TINY, "train.epochs=1")
+    assert code == 0, err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert "old" not in metrics and metrics["epochs"] == 1
+    assert len((out / "log.csv").read_text().splitlines()) == 2  # header and the one new epoch
+    assert (out / "notes.txt").read_text() == "mine"
+    with pytest.raises(SystemExit) as stop:  # argparse: one or the other
+        main(["train", "--out", str(out), "--overwrite", "--resume"])
+    assert stop.value.code == 2 and "not allowed" in capsys.readouterr().err
+
+
+def test_resume_of_a_finished_run_is_not_refused(capsys, tiny_run):
+    """``--resume`` continues the run in --out (here: already at its last epoch, so it only
+    re-evaluates best.pt and writes the same metrics)."""
+    from conftest import TINY
+
+    metrics = json.loads((tiny_run / "metrics.json").read_text())
+    code, text, err = run(capsys, "train", "--out", str(tiny_run), "--resume", "--no-progress", "--json", *TINY)
+    assert code == 0, err
+    assert json.loads(text.strip().splitlines()[-1])["test_oa"] == pytest.approx(metrics["test_oa"])
+
+
+# --------------------------------------------------------------------------- strict config keys
+
+
+@pytest.mark.parametrize("command,job,override,named", [
+    (["train"], "cls", "train.epoch=3", "train.epochs"),
+    (["train"], "cls", "data.num_point=64", "data.num_points"),
+    (["train", "--preset", "synthetic-parts"], "seg", "model.decoder_dim=[8,8]", "model.decoder_dims"),
+    (["detect", "train"], "det", "train.rotate_rang=0.5", "train.rotate_range"),
+])
+def test_config_typos_exit_2_naming_the_key(capsys, tmp_path, command, job, override, named):
+    """The typo comes last, after a tiny job's overrides (on code without the check, the tiny
+    job trains in seconds and exits 0)."""
+    from conftest import TINY
+
+    tiny = {"cls": TINY, "seg": TINY_SEG, "det": TINY_DET}[job]
+    code, _, err = run(capsys, *command, "--out", str(tmp_path / "run"), "--no-progress", *tiny, override)
+    assert code == 2 and named in err and "Traceback" not in err, err
+    assert not (tmp_path / "run").exists()
+
+
+# ---------------------------------------------------------------------------- malformed checkpoints
+
+
+def _malformed(tiny_run, tmp_path, kind: str):
+    """A copy of the tiny run's best.pt with one defect; returns ``(path, what the message must name)``."""
+    import torch
+
+    from pointenet.engine.checkpoint import load_checkpoint
+
+    path = tmp_path / f"{kind}.pt"
+    if kind == "not_torch":
+        path.write_text("this is not a checkpoint\n")
+        return path, "cannot be read"
+    ckpt = load_checkpoint(tiny_run / "best.pt")
+    if kind == "no_model_config":
+        del ckpt["model_config"]
+    elif kind == "no_weights":
+        del ckpt["model"]
+    elif kind == "no_format":
+        del ckpt["format"]
+    elif kind == "wrong_format":
+        ckpt["format"] = "someone-elses-v3"
+    elif kind == "no_classes":
+        del ckpt["classes"]
+    elif kind == "no_config":
+        del ckpt["config"]
+    elif kind == "mismatched":
+        key = next(k for k, v in ckpt["model"].items() if v.dim() == 2)
+        ckpt["model"][key] = ckpt["model"][key][:, :-1]
+    torch.save(ckpt, path)
+    named = {"no_model_config": "model_config", "no_weights": "'model'", "no_format": "no format tag",
+             "wrong_format": "someone-elses-v3", "no_classes": "classes", "no_config": "'config'",
+             "mismatched": "do not fit"}[kind]
+    return path, named
+
+
+KINDS = ["not_torch", "no_model_config", "no_weights", "no_format", "wrong_format", "no_classes", "no_config",
+         "mismatched"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_malformed_checkpoints_exit_2_naming_file_and_defect(capsys, tiny_run, tmp_path, kind):
+    """eval, predict, export and detect predict: exit 2, the file and what is wrong, no traceback."""
+    path, named = _malformed(tiny_run, tmp_path, kind)
+    np.save(tmp_path / "x.npy", np.random.default_rng(0).random((200, 3)).astype(np.float32))
+    commands = [["eval", "--checkpoint", str(path)],
+                ["predict", "--checkpoint", str(path), str(tmp_path / "x.npy")],
+                ["export", "--checkpoint", str(path), "--format", "torchscript", "--out", str(tmp_path / "m.pt")],
+                ["detect", "predict", "--checkpoint", str(path), "--out", str(tmp_path / "pred")]]
+    for argv in commands:
+        if argv[0] == "detect" and kind in ("mismatched", "no_classes"):
+            continue  # a sound classification checkpoint: refused as not a detector (below)
+        code, _, err = run(capsys, *argv)
+        assert code == 2 and str(path) in err and named in err.replace(str(path), "") and "Traceback" not in err, \
+            (argv, err)
+
+
+@pytest.mark.parametrize("kind", ["not_torch", "no_model_config", "wrong_format", "mismatched", "no_rng"])
+def test_resume_from_a_malformed_checkpoint_exits_2(capsys, tiny_run, tmp_path, kind):
+    import torch
+
+    from conftest import TINY
+    from pointenet.engine.checkpoint import load_checkpoint
+
+    if kind == "no_rng":
+        path, named = tmp_path / "no_rng.pt", "'rng'"
+        ckpt = load_checkpoint(tiny_run / "last.pt")
+        del ckpt["rng"]
+        torch.save(ckpt, path)
+    else:
+        path, named = _malformed(tiny_run, tmp_path, kind)
+        if kind == "mismatched":
+            named = "does not fit"
+    code, _, err = run(capsys, "train", "--out", str(tmp_path / "run"), "--resume", str(path), "--no-progress", *TINY)
+    assert code == 2 and str(path) in err and named in err.replace(str(path), "") and "Traceback" not in err, err
+
+
+def test_detect_predict_refuses_a_classification_checkpoint(capsys, tiny_run, tmp_path):
+    code, _, err = run(capsys, "detect", "predict", "--checkpoint", str(tiny_run / "best.pt"), "--out",
+                       str(tmp_path / "pred"))
+    assert code == 2 and "not a detection checkpoint" in err

@@ -8,13 +8,22 @@ import json
 def add_parser(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint on a data split")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", help="a best.pt / last.pt file")
+    src.add_argument("--checkpoint", action="append", help="a best.pt / last.pt file; repeat it to "
+                     "evaluate the ensemble of several checkpoints (mean of their class probabilities)")
     src.add_argument("--model", help="a shipped model, e.g. modelnet10")
     p.add_argument("--data", help="data set spec (default: the one the model was trained on)")
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
     p.add_argument("--voting", type=int, default=None, help="test-time voting rounds (default: config)")
+    p.add_argument("--vote-kinds", default="scale", help="what each vote varies, comma-separated: scale "
+                   "(the authors' anisotropic scaling), rotate (about z, within 15 degrees), resample (another "
+                   "random subset of the points read; use with --points) (classification)")
+    p.add_argument("--points", type=int, default=None, help="points read per shape (default: the model's); "
+                   "more than the model takes gives resample votes and perturbations points to draw from")
+    p.add_argument("--perturb", default=None, help="validation protocol: shift each shape first, "
+                   "comma-separated kinds of resample, density, scale, rotate, jitter (classification)")
     p.add_argument("--protocol", choices=["pointnet2", "release"], default=None,
                    help="part mIoU protocol (segmentation; default: config)")
+    p.add_argument("--seed", type=int, default=None, help="seed of votes and perturbations (default: config)")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--per-class", action="store_true", help="also print per-class accuracy / per-category mIoU")
     p.add_argument("--plots", metavar="DIR", help="write confusion.png (classification) or part renders "
@@ -27,26 +36,42 @@ def run(args) -> int:
     from torch.utils.data import DataLoader
 
     from ..engine.checkpoint import open_model
-    from ..engine.trainer import build_split
+    from ..data.build import build_split
     from ..tasks import TASKS
 
-    model, ckpt, name = open_model(args.checkpoint, args.model)
+    opened = [open_model(c, None) for c in args.checkpoint] if args.checkpoint else [open_model(None, args.model)]
+    model, ckpt, name = opened[0]
     cfg, task_name = ckpt["config"], ckpt.get("task")
     if task_name not in TASKS:
         raise ValueError(f"{name}: unknown task {task_name!r}")
     task = TASKS[task_name]
+    if args.points is not None:
+        cfg = dict(cfg, data=dict(cfg["data"], num_points=args.points))
     ds = build_split(cfg, args.split, args.data)
-    _check_labels(model, ds, task_name)
+    for other, other_ckpt, other_name in opened:
+        _check_labels(other, ds, task_name)
+        if other_ckpt.get("task") != task_name or other_ckpt.get("classes") != ckpt.get("classes"):
+            raise ValueError(f"{other_name}: an ensemble needs checkpoints of one task with the same classes")
     t = cfg["train"]
     opts = {"voting": int(t.get("voting", 0)) if args.voting is None else args.voting,
-            "protocol": args.protocol or t.get("miou_protocol", "pointnet2"), "seed": int(t.get("seed", 0))}
+            "protocol": args.protocol or t.get("miou_protocol", "pointnet2"), "seed": int(t.get("seed", 0)) if args.seed is None else args.seed}
+    if task_name == "classification":
+        opts["vote_kinds"] = _kinds(args.vote_kinds)
+        opts["perturb"] = _kinds(args.perturb or "")
+        model = [m for m, _, _ in opened] if len(opened) > 1 else model
+    elif len(opened) > 1 or args.perturb:
+        raise ValueError("ensembles and --perturb are for classification checkpoints")
     res = task.evaluate(model, DataLoader(ds, batch_size=args.batch_size), ds, **opts)
     out = {"split": args.split, "samples": len(ds), **{m: res[m] for m in task.LOG_METRICS}}
     if args.per_class:
         out["per_class"] = _per_class(res, ds, task_name)
     if args.plots:
         out["plots"] = _plots(args.plots, model, ds, res, task_name)
-    out.update({"voting": opts["voting"]} if task_name == "classification" else {"protocol": opts["protocol"]})
+    if task_name == "classification":
+        out.update(voting=opts["voting"], vote_kinds=list(opts["vote_kinds"]), perturb=list(opts["perturb"]),
+                   points=ds[0]["points"].shape[0], models=len(opened))
+    else:
+        out["protocol"] = opts["protocol"]
     if args.json:
         print(json.dumps(out))
     else:
@@ -57,6 +82,10 @@ def run(args) -> int:
         for path in out.get("plots", []):
             print(f"wrote {path}")
     return 0
+
+
+def _kinds(text: str) -> tuple[str, ...]:
+    return tuple(k.strip() for k in text.split(",") if k.strip())
 
 
 def _per_class(res: dict, ds, task_name: str) -> dict:

@@ -2,7 +2,8 @@
 
 Classification prints the label and its probability; part segmentation (``--category NAME``)
 prints the number of points per predicted part and, with ``--save-labels DIR``, writes one part id
-per point to ``DIR/<file stem>.seg.txt``.
+per point to ``DIR/<file stem>.seg.txt``. ``--columns`` names the columns of ``.npy`` and headerless
+text files (e.g. ``--columns xyz+normals`` for a model that needs normals).
 """
 
 from __future__ import annotations
@@ -15,38 +16,68 @@ from pathlib import Path
 def add_parser(sub) -> None:
     p = sub.add_parser("predict", help="classify or segment point cloud files (.pcd .ply .off .npy .txt .xyz)")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", help="a best.pt / last.pt file")
+    src.add_argument("--checkpoint", action="append", help="a best.pt / last.pt file; repeat it for the "
+                     "ensemble of several classifiers (mean of their class probabilities)")
     src.add_argument("--model", help="a shipped model, e.g. modelnet10")
     p.add_argument("files", nargs="+", metavar="FILE")
     p.add_argument("--category", help="object category of the files (part segmentation)")
     p.add_argument("--save-labels", metavar="DIR", help="write per-point part ids (part segmentation)")
+    p.add_argument("--columns", metavar="COLS", help="columns of .npy / headerless text files: xyz (default), "
+                   "xyz+normals, xyz+rgb or names such as x,y,z,nx,ny,nz")
+    p.add_argument("--voting", type=int, default=0, help="test-time votes per file (classification), "
+                   "run as one batch")
+    p.add_argument("--vote-kinds", default="scale,rotate,resample", help="what each vote varies, "
+                   "comma-separated: scale, rotate (about z, within 15 degrees), resample (another random "
+                   "subset of the file's points)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the votes")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
     p.set_defaults(run=run)
 
 
-def _load(path: str, model):
-    """``[1, num_points, C]`` float tensor of the file, normalised and resampled for ``model``."""
+def _load(path: str, model, keep_all: bool = False, columns: tuple[str, ...] | None = None):
+    """``[1, num_points, C]`` float tensor of the file, normalised and resampled for ``model``; with
+    ``keep_all`` every point of a file with more (normalised over the points the model sees)."""
     import torch
+
+    import numpy as np
 
     from ..data.io import read_points
     from ..data.transforms import normalize_unit_sphere, resample
 
-    pts = read_points(path, n_samples=model.num_points)
+    pts = read_points(path, n_samples=model.num_points, columns=columns)
     need = model.min_points()
     if len(pts) < need:
         raise ValueError(f"{path}: only {len(pts)} points; the model needs at least {need}")
     if "normal" in model.input_features and pts.shape[1] < 6:
-        raise ValueError(f"{path}: the model needs normals (x y z nx ny nz), the file has only xyz")
+        raise ValueError(f"{path}: the model needs normals (x y z nx ny nz) and none were read; a .npy or "
+                         "headerless text file names its columns with --columns, e.g. --columns xyz+normals")
+    if keep_all and len(pts) > model.num_points:
+        first = normalize_unit_sphere(pts[:model.num_points])  # the unvoted view, as without votes
+        raw = pts[:model.num_points, :3]
+        centre, scale = raw.mean(0), np.linalg.norm(raw - raw.mean(0), axis=1).max()
+        rest = pts.astype(np.float32, copy=True)
+        rest[:, :3] = (rest[:, :3] - centre) / (scale if scale > 0 else 1.0)
+        rest[:model.num_points] = first
+        return torch.from_numpy(rest).unsqueeze(0)
     return torch.from_numpy(normalize_unit_sphere(resample(pts, model.num_points))).unsqueeze(0)
 
 
 def run(args) -> int:
     import torch
 
+    from ..data.io import parse_columns
     from ..engine.checkpoint import open_model
+    from ..tasks.classification import predict_probabilities
 
-    model, ckpt, _ = open_model(args.checkpoint, args.model)
+    columns = parse_columns(args.columns, "--columns")
+    opened = [open_model(c, None) for c in args.checkpoint] if args.checkpoint else [open_model(None, args.model)]
+    model, ckpt, _ = opened[0]
     seg = ckpt.get("task") == "partseg"
+    if seg and (len(opened) > 1 or args.voting):
+        raise ValueError("ensembles and --voting are for classifiers")
+    if any(c.get("classes") != ckpt.get("classes") for _, c, _ in opened):
+        raise ValueError("an ensemble needs classifiers with the same classes")
+    kinds = tuple(k.strip() for k in args.vote_kinds.split(",") if k.strip())
     if seg:
         if args.category not in ckpt["categories"]:
             raise ValueError(f"part segmentation needs --category, one of: {', '.join(ckpt['categories'])}")
@@ -54,7 +85,7 @@ def run(args) -> int:
     failed = 0
     for path in args.files:
         try:
-            x = _load(path, model)
+            x = _load(path, model, keep_all=args.voting > 0 and "resample" in kinds, columns=columns)
         except ValueError as err:
             print(f"pointenet predict: error: {err}", file=sys.stderr)
             failed += 1
@@ -63,7 +94,8 @@ def run(args) -> int:
             if seg:
                 line = _segment(model, x, cat, ckpt, path, args.save_labels)
             else:
-                prob = model(x).softmax(-1)[0]
+                g = torch.Generator().manual_seed(args.seed)
+                prob = predict_probabilities([m for m, _, _ in opened], x, args.voting, g, kinds)[0]
                 k = int(prob.argmax())
                 line = {"file": str(path), "label": ckpt["classes"][k], "class_id": k, "probability": float(prob[k])}
         if args.json:
