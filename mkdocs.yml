@@ -1,6 +1,7 @@
 # The documentation site: `make docs` (or `mkdocs build --strict`) builds it into site/, offline.
 # Needs the docs extra: pip install -e '.[docs]'. Pages under docs/; the CLI reference and the
-# preset tables are generated from the code at build time by docs/hooks.py.
+# preset tables are generated from the code at build time by docs/hooks.py, which also turns the
+# equations (found by pymdownx.arithmatex) into MathML: no script, nothing fetched from the network.
 site_name: pointenet
 site_description: PointeNet point cloud analysis (MGE, MLGA, MAA, DSE) in pure PyTorch
 copyright: Copyright &copy; the pointenet authors, MIT licence
@@ -50,15 +51,11 @@ markdown_extensions:
   - pymdownx.superfences
   - pymdownx.highlight
   - pymdownx.inlinehilite
-  - pymdownx.arithmatex:
+  - pymdownx.arithmatex:  # marks the equations; docs/hooks.py converts them to MathML
       generic: true
   - pymdownx.snippets:
       base_path: ["."]
       check_paths: true
-
-extra_javascript:
-  - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
 
 plugins:
   - search

@@ -21,6 +21,12 @@ A page asks for generated content with an HTML comment on a line of its own:
     the public names of module ``NAME`` with the first line of their docstrings, or a note that
     the module is not part of this build.
 
+Equations (``\\( ... \\)`` inline, ``\\[ ... \\]`` display, or ``$ ... $`` / ``$$ ... $$``; found
+by ``pymdownx.arithmatex``, which keeps them out of Markdown's way) are converted to MathML here,
+at build time, with ``latex2mathml``: browsers render MathML natively, so the site needs no
+script and no network to show them. An equation that does not convert, or that uses a command
+the converter does not know, fails the build.
+
 Registered in ``mkdocs.yml`` under ``hooks:``.
 """
 
@@ -202,7 +208,7 @@ def _preset_info() -> tuple[dict, ...]:
     import yaml
 
     from pointenet.models import create_model, list_presets
-    from pointenet.tasks import TASK_OF_MODEL
+    from pointenet.models.registry import model_task
 
     torch.manual_seed(0)
     info = []
@@ -211,7 +217,7 @@ def _preset_info() -> tuple[dict, ...]:
         cfg = yaml.safe_load(text)
         params = sum(p.numel() for p in create_model(preset=name).parameters() if p.requires_grad)
         info.append({"name": name, "text": text, "cfg": cfg, "params": params,
-                     "task": TASK_OF_MODEL.get(cfg["model"]["name"], "–")})
+                     "task": model_task(cfg["model"]["name"]) or "–"})
     return tuple(info)
 
 
@@ -407,6 +413,54 @@ def docstring(name: str) -> str:
 
 GENERATORS = {"cli": cli_reference, "detect-actions": detect_actions, "presets": presets,
               "model-args": model_args}
+
+
+# --- equations ----------------------------------------------------------------------------------
+
+MATH = re.compile(r'<(div|span) class="arithmatex">\s*\\([\[(])(.*?)\\[\])]\s*</\1>', re.DOTALL)
+UNSUPPORTED = re.compile(r"\\|mathspace\"")  # an unknown command, or a named space browsers ignore
+
+
+@functools.lru_cache(maxsize=None)
+def _latex_converter():
+    try:
+        from latex2mathml.converter import convert
+    except ImportError as err:
+        raise ImportError("the documentation renders its equations at build time with latex2mathml: "
+                          "pip install -e '.[docs]' (or pip install latex2mathml)") from err
+    return convert
+
+
+def latex_to_mathml(tex: str, display: bool) -> str:
+    """One LaTeX equation as a MathML ``<math>`` element (``display="block"`` or ``"inline"``).
+    Raises ``ValueError`` if the converter fails or leaves LaTeX it does not know in its output."""
+    try:
+        mathml = _latex_converter()(tex, display="block" if display else "inline")
+    except Exception as err:  # the converter's own exceptions have no common base class
+        raise ValueError(f"cannot convert {tex!r} to MathML: {type(err).__name__} {err}") from err
+    bad = UNSUPPORTED.search(mathml)
+    if bad:
+        raise ValueError(f"cannot convert {tex!r} to MathML: unsupported LaTeX near "
+                         f"{mathml[max(0, bad.start() - 40): bad.end() + 20]!r}")
+    return mathml
+
+
+def render_math(page_html: str, where: str = "") -> str:
+    """Every equation of a page's HTML, as wrapped by ``pymdownx.arithmatex`` (generic mode),
+    replaced by MathML inside the same ``div`` / ``span``."""
+    def replace(match: re.Match) -> str:
+        tag, display, tex = match.group(1), match.group(2) == "[", html.unescape(match.group(3))
+        try:
+            mathml = latex_to_mathml(tex.strip(), display)
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from err
+        return f'<{tag} class="arithmatex">{mathml}</{tag}>'
+
+    return MATH.sub(replace, page_html)
+
+
+def on_page_content(page_html: str, page, config, files) -> str:
+    return render_math(page_html, page.file.src_path)
 
 
 def on_page_markdown(markdown: str, page, config, files) -> str:
