@@ -44,7 +44,7 @@ README_BENCH = {
 }
 README_SCENE = {"scene_mge_ms": "about 700 ms", "scene_peak_mib": "320 MiB"}
 README_EXPORT_MS = {("onnxruntime", 1): 68, ("onnxruntime", 16): 950, ("eager", 1): 58, ("eager", 16): 670}
-README_MAX_REL_DIFF = "1e-6"
+README_MAX_REL_DIFF = "1.2e-6"
 
 
 def interleaved(fns: dict[str, Callable[[], object]], runs: int) -> dict[str, tuple[float, float]]:
