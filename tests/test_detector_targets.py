@@ -16,16 +16,7 @@ from pointenet.models.detector import BinBasedCoder, ResidualCoder, canonical_tr
 from pointenet.models.detector.losses import rpn_loss
 from pointenet.models.detector.targets import jitter_boxes
 from pointenet.tasks import detection as T
-
-#: A detector small enough to build and run in well under a second on 1,024-point frames.
-TINY = dict(
-    num_points=1024,
-    backbone=dict(npoints=(256, 64, 16, 8), radii=((0.4, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0)),
-                  nsamples=((8, 16),) * 4, mlps=(((16, 32), (16, 32)), ((32, 64), (32, 64)), ((64, 64), (64, 64)),
-                                                 ((64, 64), (64, 64))), fp_mlps=((32,), (32,), (64,), (64,))),
-    rpn=dict(head_dim=32, pre_nms_train=256, post_nms_train=32, pre_nms_test=256, post_nms_test=32),
-    rcnn=dict(num_points=32, local_dim=16, merge_dim=32, mlps=(32, 64), head_dims=(64,), roi_per_image=32))
-
+from test_detector import TINY
 
 def tiny(**kw):
     torch.manual_seed(0)

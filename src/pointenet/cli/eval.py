@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 
+from .sources import add_model_source, open_models
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint on a data split")
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", action="append", help="a best.pt / last.pt file; repeat it to "
-                     "evaluate the ensemble of several checkpoints (mean of their class probabilities)")
-    src.add_argument("--model", help="a shipped model, e.g. modelnet10")
+    add_model_source(p)
     p.add_argument("--data", help="data set spec (default: the one the model was trained on)")
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
     p.add_argument("--voting", type=int, default=None, help="test-time voting rounds (default: config)")
@@ -35,11 +34,10 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from torch.utils.data import DataLoader
 
-    from ..engine.checkpoint import open_model
     from ..data.build import build_split
     from ..tasks import TASKS
 
-    opened = [open_model(c, None) for c in args.checkpoint] if args.checkpoint else [open_model(None, args.model)]
+    opened = open_models(args)
     model, ckpt, name = opened[0]
     cfg, task_name = ckpt["config"], ckpt.get("task")
     if task_name not in TASKS:
@@ -48,10 +46,8 @@ def run(args) -> int:
     if args.points is not None:
         cfg = dict(cfg, data=dict(cfg["data"], num_points=args.points))
     ds = build_split(cfg, args.split, args.data)
-    for other, other_ckpt, other_name in opened:
+    for other, _, _ in opened:
         _check_labels(other, ds, task_name)
-        if other_ckpt.get("task") != task_name or other_ckpt.get("classes") != ckpt.get("classes"):
-            raise ValueError(f"{other_name}: an ensemble needs checkpoints of one task with the same classes")
     t = cfg["train"]
     opts = {"voting": int(t.get("voting", 0)) if args.voting is None else args.voting,
             "protocol": args.protocol or t.get("miou_protocol", "pointnet2"), "seed": int(t.get("seed", 0)) if args.seed is None else args.seed}

@@ -9,16 +9,15 @@ text files (e.g. ``--columns xyz+normals`` for a model that needs normals).
 from __future__ import annotations
 
 import json
+
+from .sources import add_model_source, open_models
 import sys
 from pathlib import Path
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("predict", help="classify or segment point cloud files (.pcd .ply .off .npy .txt .xyz)")
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", action="append", help="a best.pt / last.pt file; repeat it for the "
-                     "ensemble of several classifiers (mean of their class probabilities)")
-    src.add_argument("--model", help="a shipped model, e.g. modelnet10")
+    add_model_source(p)
     p.add_argument("files", nargs="+", metavar="FILE")
     p.add_argument("--category", help="object category of the files (part segmentation)")
     p.add_argument("--save-labels", metavar="DIR", help="write per-point part ids (part segmentation)")
@@ -66,17 +65,14 @@ def run(args) -> int:
     import torch
 
     from ..data.io import parse_columns
-    from ..engine.checkpoint import open_model
     from ..tasks.classification import predict_probabilities
 
     columns = parse_columns(args.columns, "--columns")
-    opened = [open_model(c, None) for c in args.checkpoint] if args.checkpoint else [open_model(None, args.model)]
+    opened = open_models(args)
     model, ckpt, _ = opened[0]
     seg = ckpt.get("task") == "partseg"
     if seg and (len(opened) > 1 or args.voting):
         raise ValueError("ensembles and --voting are for classifiers")
-    if any(c.get("classes") != ckpt.get("classes") for _, c, _ in opened):
-        raise ValueError("an ensemble needs classifiers with the same classes")
     kinds = tuple(k.strip() for k in args.vote_kinds.split(",") if k.strip())
     if seg:
         if args.category not in ckpt["categories"]:
