@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import random
 import time
 from pathlib import Path
@@ -28,7 +29,7 @@ from .sections import TrainSection, check_config
 
 # build_split / data_options (pointenet.data.build) and select_device (pointenet.engine.runtime)
 # are also importable from here, where they were first defined.
-__all__ = ["Trainer", "seed_everything", "make_optimizer", "make_scheduler", "existing_run", "clear_run",
+__all__ = ["Trainer", "seed_everything", "make_optimizer", "make_scheduler", "warmup_cosine", "existing_run", "clear_run",
            "RUN_FILES", "build_split", "data_options", "select_device"]
 
 #: What :meth:`Trainer.fit` writes into its folder: a folder holding any of these holds a run.
@@ -72,16 +73,40 @@ def make_optimizer(params, cfg: TrainSection | dict[str, Any]) -> torch.optim.Op
     raise ValueError(f"unknown optimizer {name!r}; choose sgd, adam or adamw")
 
 
-def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainSection | dict[str, Any]):
+def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainSection | dict[str, Any], steps_per_epoch: int = 1):
     """The learning-rate schedule of a ``train`` section (``scheduler``, ``epochs``, ``min_lr``,
-    ``step_size``, ``gamma``), stepped once per epoch."""
+    ``step_size``, ``gamma``, ``warmup_epochs``, ``schedule_per``).
+
+    Stepped once per epoch (``schedule_per: epoch``) or once per training step (``step``; then
+    ``steps_per_epoch`` sets the length). With ``warmup_epochs > 0`` or per step, the cosine is
+    :func:`warmup_cosine`."""
     t = _section(cfg)
     t.require("epochs")
+    if t.schedule_per not in ("epoch", "step"):
+        raise ValueError(f"train.schedule_per={t.schedule_per!r}; choose epoch or step")
+    per_step = t.schedule_per == "step"
+    if t.scheduler == "cosine" and (per_step or t.warmup_epochs > 0):
+        unit = steps_per_epoch if per_step else 1
+        total, warmup = t.epochs * unit, round(t.warmup_epochs * unit)
+        lr = opt.param_groups[0]["lr"]
+        return torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda i: warmup_cosine(i, total, warmup, lr, t.min_lr) / lr)
+    if per_step:
+        raise ValueError("train.schedule_per=step needs train.scheduler=cosine")
     if t.scheduler == "cosine":
         return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=t.epochs, eta_min=t.min_lr)
     if t.scheduler == "step":
         return torch.optim.lr_scheduler.StepLR(opt, step_size=t.step_size, gamma=t.gamma)
     raise ValueError(f"unknown scheduler {t.scheduler!r}; choose cosine or step")
+
+
+def warmup_cosine(i: int, total: int, warmup: int, lr: float, min_lr: float) -> float:
+    """Learning rate at step ``i`` of ``total``: a linear rise over the first ``warmup`` steps to
+    ``lr`` (``lr (i + 1) / warmup``), then a cosine from ``lr`` to ``min_lr`` over the rest."""
+    if i < warmup:
+        return lr * (i + 1) / warmup
+    progress = min(1.0, (i - warmup) / max(1, total - warmup))
+    return min_lr + (lr - min_lr) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
 AMP_DTYPES = {"off": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -128,7 +153,7 @@ class Trainer:
             cfg["train"]["epochs"] = t.epochs = 1
         else:
             self.opt = make_optimizer(self.model.parameters(), t)
-            self.sched = make_scheduler(self.opt, t)
+            self.sched = make_scheduler(self.opt, t, max(1, len(self.train_set) // t.batch_size))
         t.require("batch_size")
         self.rows = shard_rows(t.batch_size, self.dist) if self.dist.enabled else slice(None)
         self.net = self._parallel(t.sync_bn)
@@ -246,11 +271,17 @@ class Trainer:
             self._check_finite(loss)
             self.opt.zero_grad(set_to_none=True)
             self.scaler.scale(loss).backward()
+            if t.grad_clip:
+                self.scaler.unscale_(self.opt)
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
             self.scaler.step(self.opt)
             self.scaler.update()
+            if t.schedule_per == "step":
+                self.sched.step()
             total, correct, seen = total + float(loss.detach()) * n, correct + ok, seen + n
             bar.set_postfix(loss=f"{total / seen:.3f}", acc=f"{correct / seen:.3f}")
-        self.sched.step()
+        if t.schedule_per == "epoch":
+            self.sched.step()
         self.epoch += 1
         total, correct, seen = all_reduce_sum([total, correct, seen], self.dist)
         return self._after_epoch(val_loader, lr, total, int(correct), int(seen), start)
