@@ -19,7 +19,7 @@ from torch import nn
 from pointenet.ops.knn import break_ties  # topk leaves exact ties unspecified: ties by index, as the fast models
 
 
-# ---------------------------------------------------------------- non-learnable steps (eqs. 1, 4-6)
+# ---------------------------------------------------------- non-learnable steps (eqs. 1, 4-6)
 def square_distance(src, dst):
     """[B, M, 3], [B, N, 3] -> [B, M, N] squared distances by the expansion |a|^2 + |b|^2 - 2ab."""
     d = -2 * torch.matmul(src, dst.permute(0, 2, 1))
@@ -74,7 +74,7 @@ def pose_geo(knn_xyz, out_dim, alpha, beta):
     return pe.permute(0, 1, 4, 2, 3).contiguous().view(B, out_dim, G, K)
 
 
-# ---------------------------------------------------------------- learnable layers, [B, C, ...] layout
+# ------------------------------------------------------- learnable layers, [B, C, ...] layout
 def conv_bn(cin, cout, dims, bias=False, act=True):
     conv = (nn.Conv1d if dims == 1 else nn.Conv2d)(cin, cout, 1, bias=bias)
     bn = nn.BatchNorm1d(cout) if dims == 1 else nn.BatchNorm2d(cout)
@@ -334,7 +334,7 @@ def _cls_head_pairs(ref, fast) -> Pairs:
     return pairs
 
 
-# ---------------------------------------------------------------- trained-like values
+# ------------------------------------------------------------------------ trained-like values
 def perturb_(model: nn.Module, seed: int = 0) -> nn.Module:
     """Every parameter and batch-norm statistic of the fast model ``model`` moved away from its
     initial value, in place, from a generator seeded with ``seed``; returns ``model``.

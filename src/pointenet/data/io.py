@@ -44,7 +44,7 @@ import re
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple, Union
+from typing import Sequence
 
 import numpy as np
 
@@ -63,9 +63,9 @@ __all__ = [
     "write_ply",
 ]
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
-SUPPORTED_SUFFIXES: Tuple[str, ...] = (".pcd", ".ply", ".off", ".npy", ".txt", ".xyz", ".pts", ".csv")
+SUPPORTED_SUFFIXES: tuple[str, ...] = (".pcd", ".ply", ".off", ".npy", ".txt", ".xyz", ".pts", ".csv")
 
 _NORMAL_NAMES = (("normal_x", "normal_y", "normal_z"), ("nx", "ny", "nz"))
 
@@ -76,7 +76,7 @@ COLUMN_PRESETS = {
 }
 _PRESET_ALIASES = {"xyz+normal": "xyz+normals"}
 
-Columns = Union[str, Sequence[str], None]
+Columns = str | Sequence[str] | None
 
 
 class PointFileError(ValueError):
@@ -116,7 +116,7 @@ def _decode(path: PathLike, data: bytes) -> str:
         raise _err(path, f"not a text file (invalid UTF-8 at byte {e.start})") from None
 
 
-def _text_lines(text: str, inline_comments: bool = False, first_lineno: int = 1) -> List[Tuple[int, str]]:
+def _text_lines(text: str, inline_comments: bool = False, first_lineno: int = 1) -> list[tuple[int, str]]:
     """``(line number, stripped line)`` for every line that is neither blank nor a comment."""
     out = []
     for no, line in enumerate(text.splitlines(), first_lineno):
@@ -128,7 +128,7 @@ def _text_lines(text: str, inline_comments: bool = False, first_lineno: int = 1)
     return out
 
 
-def _split(line: str) -> List[str]:
+def _split(line: str) -> list[str]:
     """Comma-separated when the line has a comma, else whitespace-separated."""
     if "," in line:
         return [t.strip() for t in line.split(",")]
@@ -153,10 +153,10 @@ def _to_float(path: PathLike, tokens: Sequence[str], where: str) -> np.ndarray:
 
 
 def _rows_to_array(
-    path: PathLike, lines: List[Tuple[int, str]], width: int, exact: bool = True
+    path: PathLike, lines: list[tuple[int, str]], width: int, exact: bool = True
 ) -> np.ndarray:
     """Parse text rows into float64 ``[len(lines), width]``; ``exact=False`` drops extra columns."""
-    flat: List[str] = []
+    flat: list[str] = []
     for no, line in lines:
         toks = _split(line)
         if (len(toks) != width) if exact else (len(toks) < width):
@@ -175,7 +175,7 @@ def _rows_to_array(
 
 def _select(
     path: PathLike, names: Sequence[str], what: str = "field"
-) -> Tuple[List[int], Optional[List[int]]]:
+) -> tuple[list[int], list[int] | None]:
     """Indices of x, y, z (required) and of the normals (``None`` when absent) among ``names``."""
     index = {}
     for i, name in enumerate(names):
@@ -191,7 +191,7 @@ def _select(
     return xyz, None
 
 
-def parse_columns(columns: Columns, option: str = "columns") -> Optional[Tuple[str, ...]]:
+def parse_columns(columns: Columns, option: str = "columns") -> tuple[str, ...] | None:
     """Names of the leading columns of headerless files (``.npy``, text without a name row).
 
     Args:
@@ -230,7 +230,7 @@ def parse_columns(columns: Columns, option: str = "columns") -> Optional[Tuple[s
     return names
 
 
-def _columns_problem(names: Tuple[str, ...]) -> Optional[str]:
+def _columns_problem(names: tuple[str, ...]) -> str | None:
     """What is wrong with a list of column names, or ``None``."""
     if not names:
         return "no column names"
@@ -251,8 +251,8 @@ def _columns_problem(names: Tuple[str, ...]) -> Optional[str]:
 
 
 def _headerless(
-    path: PathLike, width: int, names: Optional[Tuple[str, ...]]
-) -> Tuple[List[int], Optional[List[int]]]:
+    path: PathLike, width: int, names: tuple[str, ...] | None
+) -> tuple[list[int], list[int] | None]:
     """Indices of x, y, z and of the normals in a headerless table ``[N, width]`` named by ``names``."""
     names = names or COLUMN_PRESETS["xyz"]
     if width < len(names):
@@ -273,7 +273,7 @@ def _stack(columns: Sequence[np.ndarray], idx: Sequence[int]) -> np.ndarray:
     return np.stack([columns[i] for i in idx], axis=1)
 
 
-def _finish(path: PathLike, xyz: np.ndarray, normals: Optional[np.ndarray] = None) -> np.ndarray:
+def _finish(path: PathLike, xyz: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
     """Stack ``xyz [N, 3]`` (+ ``normals [N, 3]``) into float32 ``[N, 3 or 6]``; reject empty/non-finite."""
     n = len(xyz)
     if n == 0:
@@ -289,11 +289,11 @@ def _finish(path: PathLike, xyz: np.ndarray, normals: Optional[np.ndarray] = Non
     return pts
 
 
-# ----------------------------------------------------------------------------- dispatch
+# ----------------------------------------------------------------------------------- dispatch
 
 
 def read_points(
-    path: PathLike, n_samples: Optional[int] = None, seed: int = 0, columns: Columns = None
+    path: PathLike, n_samples: int | None = None, seed: int = 0, columns: Columns = None
 ) -> np.ndarray:
     """Read a point cloud file of any supported format, chosen by its suffix (case-insensitive).
 
@@ -328,14 +328,14 @@ def read_points(
     return (read_npy if suffix == ".npy" else read_txt)(path, names)
 
 
-def _check_n_samples(n_samples: Optional[int]) -> None:
+def _check_n_samples(n_samples: int | None) -> None:
     if n_samples is None:
         return
     if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
         raise ValueError(f"n_samples must be a positive integer or None, got {n_samples!r}")
 
 
-# ----------------------------------------------------------------------------- PCD
+# ---------------------------------------------------------------------------------------- PCD
 
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 _PCD_TYPES = {
@@ -347,9 +347,9 @@ _PCD_TYPES = {
 
 @dataclass
 class _PcdLayout:
-    names: List[str]
-    dtypes: List[str]  # numpy base dtype per field
-    counts: List[int]
+    names: list[str]
+    dtypes: list[str]  # numpy base dtype per field
+    counts: list[int]
     points: int
     data: str  # ascii | binary | binary_compressed
 
@@ -386,7 +386,7 @@ def read_pcd(path: PathLike) -> np.ndarray:
     return _finish(path, _stack(cols, xyz), _stack(cols, normals) if normals else None)
 
 
-def _pcd_header(path: PathLike, data: bytes) -> Tuple[dict, int]:
+def _pcd_header(path: PathLike, data: bytes) -> tuple[dict, int]:
     """Header lines up to and including DATA as ``{KEY: [tokens]}``, and the byte offset of the data."""
     header: dict = {}
     pos = 0
@@ -412,7 +412,7 @@ def _pcd_header(path: PathLike, data: bytes) -> Tuple[dict, int]:
     raise _err(path, "malformed PCD header: no DATA line")
 
 
-def _pcd_ints(path: PathLike, header: dict, key: str) -> List[int]:
+def _pcd_ints(path: PathLike, header: dict, key: str) -> list[int]:
     try:
         values = [int(v) for v in header[key]]
     except ValueError:
@@ -423,7 +423,7 @@ def _pcd_ints(path: PathLike, header: dict, key: str) -> List[int]:
     return values
 
 
-def _pcd_scalar(path: PathLike, header: dict, key: str, default: Optional[int] = None) -> int:
+def _pcd_scalar(path: PathLike, header: dict, key: str, default: int | None = None) -> int:
     if key not in header and default is not None:
         return default
     values = _pcd_ints(path, header, key)
@@ -464,7 +464,7 @@ def _pcd_layout(path: PathLike, header: dict) -> _PcdLayout:
     return _PcdLayout([n.lower() for n in names], dtypes, counts, points, kind)
 
 
-def _pcd_ascii(path: PathLike, data: bytes, start: int, layout: _PcdLayout) -> List[np.ndarray]:
+def _pcd_ascii(path: PathLike, data: bytes, start: int, layout: _PcdLayout) -> list[np.ndarray]:
     """Per field a float64 array ``[points, count]`` from ASCII rows."""
     first = data[:start].count(b"\n") + 1
     lines = _text_lines(_decode(path, data[start:]), first_lineno=first)
@@ -477,7 +477,7 @@ def _pcd_ascii(path: PathLike, data: bytes, start: int, layout: _PcdLayout) -> L
     return [table[:, a:b] for a, b in zip(bounds[:-1], bounds[1:])]
 
 
-def _pcd_binary(path: PathLike, data: bytes, start: int, layout: _PcdLayout) -> List[np.ndarray]:
+def _pcd_binary(path: PathLike, data: bytes, start: int, layout: _PcdLayout) -> list[np.ndarray]:
     """Per field an array ``[points, count]`` from interleaved little-endian records."""
     record = np.dtype([(f"f{i}", d, (c,)) for i, (d, c) in enumerate(zip(layout.dtypes, layout.counts))])
     expected, got = layout.points * record.itemsize, len(data) - start
@@ -489,7 +489,7 @@ def _pcd_binary(path: PathLike, data: bytes, start: int, layout: _PcdLayout) -> 
     return [rec[f"f{i}"].reshape(layout.points, -1) for i in range(len(layout.names))]
 
 
-def _pcd_compressed(path: PathLike, data: bytes, start: int, layout: _PcdLayout) -> List[np.ndarray]:
+def _pcd_compressed(path: PathLike, data: bytes, start: int, layout: _PcdLayout) -> list[np.ndarray]:
     """Per field an array ``[points, count]`` from LZF-compressed, field-by-field (column-wise) data."""
     if len(data) - start < 8:
         got = len(data) - start
@@ -570,7 +570,7 @@ def _lzf_decompress(src: bytes, out_len: int) -> bytes:
     return bytes(out)
 
 
-# ----------------------------------------------------------------------------- PLY
+# ---------------------------------------------------------------------------------------- PLY
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -586,14 +586,14 @@ _PLY_FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": "
 class _PlyProp:
     name: str
     dtype: str  # item type ("f4", ...)
-    count_dtype: Optional[str] = None  # set for list properties
+    count_dtype: str | None = None  # set for list properties
 
 
 @dataclass
 class _PlyElement:
     name: str
     count: int
-    props: List[_PlyProp] = field(default_factory=list)
+    props: list[_PlyProp] = field(default_factory=list)
 
     @property
     def has_lists(self) -> bool:
@@ -627,7 +627,7 @@ def read_ply(path: PathLike) -> np.ndarray:
     return _finish(path, _stack(cols, xyz), _stack(cols, normals) if normals else None)
 
 
-def _ply_header(path: PathLike, data: bytes) -> Tuple[str, List[_PlyElement], int]:
+def _ply_header(path: PathLike, data: bytes) -> tuple[str, list[_PlyElement], int]:
     """Format, elements and the byte offset just after ``end_header``."""
     if not re.match(rb"ply\r?\n", data):
         raise _err(path, "not a PLY file (the first line must be 'ply')")
@@ -650,7 +650,7 @@ def _ply_header(path: PathLike, data: bytes) -> Tuple[str, List[_PlyElement], in
         fmt = _ply_header_line(path, words, fmt, elements)
 
 
-def _ply_header_line(path: PathLike, words: List[str], fmt: Optional[str], elements: List[_PlyElement]):
+def _ply_header_line(path: PathLike, words: list[str], fmt: str | None, elements: list[_PlyElement]):
     """Apply one header line (format/element/property) and return the format."""
     line = " ".join(words)
     if words[0] == "format" and len(words) == 3 and words[1] in _PLY_FORMATS:
@@ -671,7 +671,7 @@ def _ply_header_line(path: PathLike, words: List[str], fmt: Optional[str], eleme
     raise _err(path, f"malformed PLY header: cannot parse line {line[:60]!r}")
 
 
-def _ply_ascii(path: PathLike, data: bytes, elements: List[_PlyElement], keep: int) -> List[Optional[np.ndarray]]:
+def _ply_ascii(path: PathLike, data: bytes, elements: list[_PlyElement], keep: int) -> list[np.ndarray | None]:
     """Walk all ASCII elements; return float64 columns ``[count]`` of element ``keep``'s scalar properties."""
     tokens = _decode(path, data).split()
     pos, cols = 0, []
@@ -684,7 +684,7 @@ def _ply_ascii(path: PathLike, data: bytes, elements: List[_PlyElement], keep: i
     return cols
 
 
-def _ply_ascii_element(path, tokens: List[str], pos: int, elem: _PlyElement, collect: bool):
+def _ply_ascii_element(path, tokens: list[str], pos: int, elem: _PlyElement, collect: bool):
     """Consume one element's tokens from ``pos``; return the new position and (if collecting) columns."""
     where = f"element {elem.name!r}"
     if not elem.has_lists:
@@ -703,7 +703,7 @@ def _ply_ascii_element(path, tokens: List[str], pos: int, elem: _PlyElement, col
             return end, []
         rows = [v for row in zip(*(block[s::width] for s in scalars)) for v in row]
         return end, _scalar_columns(path, rows, elem, where)
-    rows: List[str] = []
+    rows: list[str] = []
     for _ in range(elem.count if elem.props else 0):  # every row consumes >= 1 token
         for prop in elem.props:
             if pos >= len(tokens):
@@ -721,7 +721,7 @@ def _ply_ascii_element(path, tokens: List[str], pos: int, elem: _PlyElement, col
     return pos, _scalar_columns(path, rows, elem, where) if collect else []
 
 
-def _ply_ascii_fixed(tokens: List[str], pos: int, elem: _PlyElement):
+def _ply_ascii_fixed(tokens: list[str], pos: int, elem: _PlyElement):
     """Fast path when every row's lists have the first row's lengths (e.g. all triangles).
 
     Returns ``(end position, tokens per row, offsets of the scalar tokens in a row)``, or ``None``
@@ -746,7 +746,7 @@ def _ply_ascii_fixed(tokens: List[str], pos: int, elem: _PlyElement):
     return end, width, scalars
 
 
-def _scalar_columns(path, values: List, elem: _PlyElement, where: str) -> List[Optional[np.ndarray]]:
+def _scalar_columns(path, values: list, elem: _PlyElement, where: str) -> list[np.ndarray | None]:
     """Row-major scalar values -> one column per property (``None`` for list properties)."""
     scalars = [j for j, p in enumerate(elem.props) if p.count_dtype is None]
     if values and isinstance(values[0], str):
@@ -754,15 +754,15 @@ def _scalar_columns(path, values: List, elem: _PlyElement, where: str) -> List[O
     else:
         table = np.asarray(values, dtype=np.float64)
     table = table.reshape(elem.count, len(scalars))
-    cols: List[Optional[np.ndarray]] = [None] * len(elem.props)
+    cols: list[np.ndarray | None] = [None] * len(elem.props)
     for c, j in enumerate(scalars):
         cols[j] = table[:, c]
     return cols
 
 
-def _ply_binary(path: PathLike, data: bytes, pos: int, elements: List[_PlyElement], keep: int, endian: str):
+def _ply_binary(path: PathLike, data: bytes, pos: int, elements: list[_PlyElement], keep: int, endian: str):
     """Walk all binary elements from byte ``pos``; return columns ``[count]`` of element ``keep``'s scalars."""
-    cols: List[Optional[np.ndarray]] = []
+    cols: list[np.ndarray | None] = []
     start = pos
     for i, elem in enumerate(elements):
         collect = i == keep
@@ -787,7 +787,7 @@ def _ply_binary(path: PathLike, data: bytes, pos: int, elements: List[_PlyElemen
     return cols
 
 
-def _ply_binary_fixed(data: bytes, pos: int, elem: _PlyElement, endian: str) -> Optional[np.dtype]:
+def _ply_binary_fixed(data: bytes, pos: int, elem: _PlyElement, endian: str) -> np.dtype | None:
     """Record dtype of an element with lists when every row has the first row's list lengths, else ``None``."""
     fields, lengths, p = [], [], pos
     for j, prop in enumerate(elem.props):
@@ -813,7 +813,7 @@ def _ply_binary_fixed(data: bytes, pos: int, elem: _PlyElement, endian: str) -> 
 
 def _ply_binary_rows(path, data: bytes, pos: int, elem: _PlyElement, endian: str, collect: bool):
     """Walk an element with list properties row by row (each row consumes >= 1 byte)."""
-    values: List[float] = []
+    values: list[float] = []
     n = len(data)
     truncated = f"truncated binary data in element {elem.name!r}"
     for _ in range(elem.count if elem.props else 0):
@@ -835,12 +835,12 @@ def _ply_binary_rows(path, data: bytes, pos: int, elem: _PlyElement, endian: str
     return pos, _scalar_columns(path, values, elem, f"element {elem.name!r}") if collect else []
 
 
-# ----------------------------------------------------------------------------- OFF
+# ---------------------------------------------------------------------------------------- OFF
 
 _OFF_HEADER = re.compile(r"^(ST)?(C)?(N)?OFF(.*)$")
 
 
-def read_off(path: PathLike, n_samples: Optional[int] = None, seed: int = 0) -> np.ndarray:
+def read_off(path: PathLike, n_samples: int | None = None, seed: int = 0) -> np.ndarray:
     """Read an ASCII ``.off`` mesh: its vertices, or points sampled uniformly on its surface.
 
     Polygons are triangulated as fans; samples pick a triangle with probability proportional
@@ -863,7 +863,7 @@ def read_off(path: PathLike, n_samples: Optional[int] = None, seed: int = 0) -> 
     return _finish(path, _sample_triangles(path, verts, tris, int(n_samples), seed))
 
 
-def _off_parse(path: PathLike, lines: List[Tuple[int, str]]):
+def _off_parse(path: PathLike, lines: list[tuple[int, str]]):
     """Vertices float64 ``[V, 3]``, normals ``[V, 3]`` or ``None``, triangles int64 ``[T, 3]``."""
     match = _OFF_HEADER.match(lines[0][1]) if lines else None
     if not match:
@@ -890,9 +890,9 @@ def _off_parse(path: PathLike, lines: List[Tuple[int, str]]):
     return table[:, :3], normals, _off_faces(path, body[nv : nv + nf], nv)
 
 
-def _off_faces(path: PathLike, lines: List[Tuple[int, str]], nv: int) -> np.ndarray:
+def _off_faces(path: PathLike, lines: list[tuple[int, str]], nv: int) -> np.ndarray:
     """Fan-triangulate face lines ``k i_1 ... i_k [colour]`` into int64 ``[T, 3]``; check indices."""
-    tris: List[Tuple[int, int, int]] = []
+    tris: list[tuple[int, int, int]] = []
     for no, line in lines:
         toks = line.split()
         try:
@@ -924,7 +924,7 @@ def _sample_triangles(path: PathLike, verts: np.ndarray, tris: np.ndarray, n: in
     return (1 - su) * a[pick] + su * (1 - v) * b[pick] + su * v * c[pick]
 
 
-# ----------------------------------------------------------------------------- NPY
+# ---------------------------------------------------------------------------------------- NPY
 
 
 def read_npy(path: PathLike, columns: Columns = None) -> np.ndarray:
@@ -972,7 +972,7 @@ def _npy_check_header(path: PathLike, data: bytes) -> None:
     _reject_extra(path, data[f.tell() + need :], f"{got} bytes of data", f"shape {list(shape)}, {need} bytes")
 
 
-# ----------------------------------------------------------------------------- text
+# --------------------------------------------------------------------------------------- text
 
 
 _NAME = re.compile(r"[A-Za-z_][\w.]*")
@@ -1014,7 +1014,7 @@ def read_txt(path: PathLike, columns: Columns = None) -> np.ndarray:
     return _finish(path, table[:, xyz], table[:, normals] if normals else None)
 
 
-# ----------------------------------------------------------------------------- writers
+# ------------------------------------------------------------------------------------ writers
 
 
 def _points_for_writing(points) -> np.ndarray:

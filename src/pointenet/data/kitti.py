@@ -49,7 +49,7 @@ from __future__ import annotations
 import os
 import struct
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Sequence
 
 import numpy as np
 
@@ -59,7 +59,7 @@ __all__ = ["KittiDataError", "read_velodyne", "png_size", "Calibration", "boxes_
            "boxes_lidar_to_camera", "boxes_to_image_bbox", "fov_mask", "observation_angle",
            "wrap_angle", "KittiDetection", "write_detections", "LAYOUT"]
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -80,8 +80,7 @@ def wrap_angle(angle):
     return (np.asarray(angle, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi
 
 
-# --------------------------------------------------------------------------------------------
-# files
+# -------------------------------------------------------------------------------------- files
 
 
 def read_velodyne(path: PathLike) -> np.ndarray:
@@ -109,7 +108,7 @@ def read_velodyne(path: PathLike) -> np.ndarray:
     return points
 
 
-def png_size(path: PathLike) -> Tuple[int, int]:
+def png_size(path: PathLike) -> tuple[int, int]:
     """``(height, width)`` of a PNG image, read from its IHDR header (no image library).
 
     Raises :class:`KittiDataError` naming the file when it is missing or not a PNG.
@@ -131,8 +130,7 @@ def png_size(path: PathLike) -> Tuple[int, int]:
     return int(height), int(width)
 
 
-# --------------------------------------------------------------------------------------------
-# calibration
+# -------------------------------------------------------------------------------- calibration
 
 # key -> (shape, accepted spellings); the KITTI tracking benchmark writes R_rect / Tr_velo_cam
 _CALIB_KEYS = {"P2": ((3, 4), ("P2",)), "R0_rect": ((3, 3), ("R0_rect", "R_rect")),
@@ -165,7 +163,7 @@ class Calibration:
     def __init__(self, path: PathLike):
         path = Path(path)
         text = read_ascii(path, "calibration file", KittiDataError)
-        values: Dict[str, np.ndarray] = {}
+        values: dict[str, np.ndarray] = {}
         for lineno, line in enumerate(text.splitlines(), 1):
             cols = line.split()
             if not cols:
@@ -197,10 +195,10 @@ class Calibration:
             self._set(mats["P2"], mats["R0_rect"], mats["Tr_velo_to_cam"], extra)
         except ValueError as err:
             raise KittiDataError(f"{path}: {err}") from None
-        self.path: Optional[Path] = path
+        self.path: Path | None = path
 
     @classmethod
-    def from_matrices(cls, P2, R0_rect, Tr_velo_to_cam, extra: Optional[dict] = None) -> "Calibration":
+    def from_matrices(cls, P2, R0_rect, Tr_velo_to_cam, extra: dict | None = None) -> "Calibration":
         """Build from ``P2 [3, 4]``, ``R0_rect [3, 3]``, ``Tr_velo_to_cam [3, 4]`` (array-likes)."""
         self = cls.__new__(cls)
         mats = []
@@ -241,7 +239,7 @@ class Calibration:
         pts = _as_points(points)
         return pts @ self._r2l[:3, :3].T + self._r2l[:3, 3]
 
-    def rect_to_image(self, points) -> Tuple[np.ndarray, np.ndarray]:
+    def rect_to_image(self, points) -> tuple[np.ndarray, np.ndarray]:
         """Rectified camera ``[N, 3]`` -> ``(uv float64 [N, 2] pixels, depth float64 [N])``.
 
         ``depth`` is the rect-frame z (metres in front of the camera); ``uv`` is meaningless where
@@ -254,7 +252,7 @@ class Calibration:
             uv = proj[:, :2] / proj[:, 2:3]
         return uv, depth
 
-    def lidar_to_image(self, points) -> Tuple[np.ndarray, np.ndarray]:
+    def lidar_to_image(self, points) -> tuple[np.ndarray, np.ndarray]:
         """LiDAR ``[N, 3+]`` -> ``(uv [N, 2], depth [N])`` as :meth:`rect_to_image`."""
         return self.rect_to_image(self.lidar_to_rect(points))
 
@@ -281,8 +279,7 @@ class Calibration:
         return f"Calibration({str(self.path) if self.path else 'matrices'})"
 
 
-# --------------------------------------------------------------------------------------------
-# boxes
+# -------------------------------------------------------------------------------------- boxes
 
 
 def _as_boxes(boxes) -> np.ndarray:
@@ -314,7 +311,7 @@ def boxes_camera_to_lidar(location, dimensions, rotation_y, calib: Calibration) 
     return np.concatenate([xyz, np.stack([l, w, h], 1), wrap_angle(-ry - np.pi / 2)[:, None]], axis=1)
 
 
-def boxes_lidar_to_camera(boxes, calib: Calibration) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def boxes_lidar_to_camera(boxes, calib: Calibration) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """LiDAR boxes ``[N, 7]`` -> ``(location [N, 3], dimensions [N, 3] (h, w, l), rotation_y [N])``.
 
     Exact inverse of :func:`boxes_camera_to_lidar`; ``rotation_y`` is wrapped to ``[-pi, pi)``.
@@ -335,7 +332,7 @@ def observation_angle(location, rotation_y) -> np.ndarray:
 _NEAR = 0.1  # metres: corners closer to the camera plane than this are clipped away
 
 
-def boxes_to_image_bbox(boxes_lidar, calib: Calibration, image_size: Optional[Sequence[int]]) -> np.ndarray:
+def boxes_to_image_bbox(boxes_lidar, calib: Calibration, image_size: Sequence[int] | None) -> np.ndarray:
     """2D image boxes ``float64 [N, 4]`` (left, top, right, bottom) of LiDAR boxes ``[N, 7]``.
 
     The bounding rectangle of the box's 8 projected corners; the part of a box behind the
@@ -398,8 +395,7 @@ def fov_mask(points, calib: Calibration, image_size: Sequence[int]) -> np.ndarra
         return (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
 
 
-# --------------------------------------------------------------------------------------------
-# data set
+# ----------------------------------------------------------------------------------- data set
 
 
 class KittiDetection:
@@ -418,8 +414,8 @@ class KittiDetection:
     ``[M, 7]`` LiDAR boxes and ``gt_names`` ``[M]`` of the objects that are not DontCare.
     """
 
-    def __init__(self, root: PathLike, split: str = "training", imageset: Optional[str] = None,
-                 velodyne: str = "auto", image_size: Optional[Sequence[int]] = None):
+    def __init__(self, root: PathLike, split: str = "training", imageset: str | None = None,
+                 velodyne: str = "auto", image_size: Sequence[int] | None = None):
         self.root = Path(root)
         self.split = split
         if not self.root.is_dir():
@@ -454,7 +450,7 @@ class KittiDetection:
                 raise KittiDataError(f"{self.velodyne_dir}: {len(missing)} frame(s) of the image set are "
                                      f"missing, e.g. {missing[0]}.bin")
 
-    def _read_imageset(self, imageset: str) -> List[str]:
+    def _read_imageset(self, imageset: str) -> list[str]:
         path = Path(imageset)
         if not (path.suffix == ".txt" and path.is_file()):
             path = self.root / "ImageSets" / f"{imageset}.txt"
@@ -468,7 +464,7 @@ class KittiDetection:
     def __len__(self) -> int:
         return len(self.frame_ids)
 
-    def image_size(self, frame_id: str) -> Tuple[int, int]:
+    def image_size(self, frame_id: str) -> tuple[int, int]:
         return self.fixed_image_size or png_size(self.image_dir / f"{frame_id}.png")
 
     def __getitem__(self, index: int) -> dict:
@@ -491,8 +487,7 @@ class KittiDetection:
         return f"KittiDetection({str(self.root)!r}, split={self.split!r}, {len(self)} frames, {self.velodyne_dir.name})"
 
 
-# --------------------------------------------------------------------------------------------
-# results
+# ------------------------------------------------------------------------------------ results
 
 
 def write_detections(path: PathLike, boxes_lidar, names, scores, calib: Calibration,

@@ -32,14 +32,13 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import Dict, Union
 
 import numpy as np
 
 __all__ = ["KittiLabelError", "CLASSES", "DIFFICULTIES", "empty_annotation", "read_label",
            "write_label", "difficulty"]
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc",
            "DontCare")
@@ -65,14 +64,14 @@ def read_ascii(path: Path, what: str, error: type = KittiLabelError, missing: st
         raise error(f"{path}: not a KITTI {what} text file ({err})") from None
 
 
-def empty_annotation(n: int = 0) -> Dict[str, np.ndarray]:
+def empty_annotation(n: int = 0) -> dict[str, np.ndarray]:
     """An annotation with ``n`` zero rows (``name`` empty strings)."""
     return {"name": np.full(n, "", dtype=object), "truncated": np.zeros(n), "occluded": np.zeros(n, np.int64),
             "alpha": np.zeros(n), "bbox": np.zeros((n, 4)), "dimensions": np.zeros((n, 3)),
             "location": np.zeros((n, 3)), "rotation_y": np.zeros(n), "score": np.zeros(n)}
 
 
-def read_label(path: PathLike, with_score: bool | None = None) -> Dict[str, np.ndarray]:
+def read_label(path: PathLike, with_score: bool | None = None) -> dict[str, np.ndarray]:
     """Read a label (15 columns) or result (16 columns) file into an annotation dict.
 
     ``with_score=None`` accepts both; ``True`` requires the score column, ``False`` forbids it.
@@ -106,7 +105,7 @@ def read_label(path: PathLike, with_score: bool | None = None) -> Dict[str, np.n
     return ann
 
 
-def write_label(path: PathLike, ann: Dict[str, np.ndarray], with_score: bool = True) -> None:
+def write_label(path: PathLike, ann: dict[str, np.ndarray], with_score: bool = True) -> None:
     """Write an annotation dict as a KITTI label (``with_score=False``) or result file.
 
     Written to a temporary file and renamed, so a reader never sees half a file.
@@ -126,7 +125,7 @@ def write_label(path: PathLike, ann: Dict[str, np.ndarray], with_score: bool = T
     os.replace(tmp, path)
 
 
-def difficulty(ann: Dict[str, np.ndarray]) -> np.ndarray:
+def difficulty(ann: dict[str, np.ndarray]) -> np.ndarray:
     """Hardest-first difficulty of each object: 0 easy, 1 moderate, 2 hard, -1 none of them.
 
     An object is *easy* when its 2D box is taller than 40 px, it is fully visible (occlusion 0)

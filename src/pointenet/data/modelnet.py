@@ -131,7 +131,7 @@ def _item(points: np.ndarray, label: int) -> dict:
             "label": torch.tensor(label, dtype=torch.long)}
 
 
-# ----------------------------------------------------------------------------- HDF5
+# --------------------------------------------------------------------------------------- HDF5
 
 
 class ModelNet40H5(Dataset):
@@ -184,7 +184,7 @@ class ModelNet40H5(Dataset):
         return _item(normalize_unit_sphere(self.data[i, : self.num_points]), int(self.labels[i]))
 
 
-# ----------------------------------------------------------------------------- normal_resampled
+# --------------------------------------------------------------------------- normal_resampled
 
 
 def _detect_prefix(root: Path, prefix: str | None) -> str:

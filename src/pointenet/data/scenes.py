@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -152,8 +151,8 @@ class SimulatedScenes(_Scenes):
     ``~/.cache/pointenet/simulated``). ``sampling``: the rule of :func:`sample_points`.
     """
 
-    def __init__(self, split: str = "train", size: Optional[int] = None, num_points: int = 16384,
-                 seed: int = 0, frame_seed: int = 0, cache: Optional[str] = None, sampling: str = "far"):
+    def __init__(self, split: str = "train", size: int | None = None, num_points: int = 16384,
+                 seed: int = 0, frame_seed: int = 0, cache: str | None = None, sampling: str = "far"):
         if split not in SPLIT_CODES:
             raise ValueError(f"unknown split {split!r} for the simulated data set; choose train, val or test")
         super().__init__(split, num_points, seed, sampling)
@@ -227,7 +226,7 @@ class KittiScenes(_Scenes):
         self.has_labels = self.kitti.has_labels
 
     @staticmethod
-    def _resolve(root: Path, split: str) -> tuple[str, Optional[str]]:
+    def _resolve(root: Path, split: str) -> tuple[str, str | None]:
         if split in ("training", "testing"):
             return split, None
         sets = root / "ImageSets"

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Dict, List, Tuple
 
 import numpy as np
 import torch
@@ -31,7 +30,7 @@ from .transforms import normalize_unit_sphere, resample
 
 __all__ = ["ShapeNetPart", "read_part_file", "PART_RANGES", "NUM_PARTS", "SPLITS", "LAYOUT"]
 
-PART_RANGES: Dict[str, Tuple[int, int]] = {
+PART_RANGES: dict[str, tuple[int, int]] = {
     "Airplane": (0, 3), "Bag": (4, 5), "Cap": (6, 7), "Car": (8, 11), "Chair": (12, 15),
     "Earphone": (16, 18), "Guitar": (19, 21), "Knife": (22, 23), "Lamp": (24, 27),
     "Laptop": (28, 29), "Motorbike": (30, 35), "Mug": (36, 37), "Pistol": (38, 40),
@@ -42,7 +41,7 @@ PART_RANGES: Dict[str, Tuple[int, int]] = {
 NUM_PARTS = 50
 """Size of the global part id space (the logits of a model cover all of it)."""
 
-SPLITS: Dict[str, Tuple[str, ...]] = {"train": ("train",), "val": ("val",), "test": ("test",),
+SPLITS: dict[str, tuple[str, ...]] = {"train": ("train",), "val": ("val",), "test": ("test",),
                                       "trainval": ("train", "val")}
 """Split names and the official split files they read (``trainval`` = train + val)."""
 
@@ -61,7 +60,7 @@ def _read_text(path: Path) -> str:
         raise ValueError(f"{path}: cannot read as UTF-8 text ({e})") from None
 
 
-def _read_categories(root: Path) -> List[Tuple[str, str]]:
+def _read_categories(root: Path) -> list[tuple[str, str]]:
     """``(name, synset)`` pairs from ``synsetoffset2category.txt``, sorted by name."""
     path = root / "synsetoffset2category.txt"
     if not path.is_file():
@@ -83,7 +82,7 @@ def _read_categories(root: Path) -> List[Tuple[str, str]]:
     return sorted(pairs)
 
 
-def _read_split(root: Path, split: str) -> List[Tuple[str, str]]:
+def _read_split(root: Path, split: str) -> list[tuple[str, str]]:
     """``(synset, shape id)`` pairs listed in one official split file."""
     path = root / "train_test_split" / f"shuffled_{split}_file_list.json"
     if not path.is_file():
@@ -103,7 +102,7 @@ def _read_split(root: Path, split: str) -> List[Tuple[str, str]]:
     return out
 
 
-def read_part_file(path: Path, parts: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
+def read_part_file(path: Path, parts: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Read one ``x y z nx ny nz part`` file and check its part ids against ``parts = (first, last)``.
 
     Returns ``(points float32 [N, 6], seg int64 [N])``; raises :class:`PointFileError` naming the file.
@@ -156,14 +155,14 @@ class ShapeNetPart(Dataset):
         if not self.root.is_dir():
             raise ValueError(f"{self.root}: data folder does not exist; {LAYOUT}")
         pairs = _read_categories(self.root)
-        self.categories: List[str] = [n for n, _ in pairs]
+        self.categories: list[str] = [n for n, _ in pairs]
         self.num_categories = len(self.categories)
         self.num_parts = NUM_PARTS
         self.parts_of_category = [list(range(PART_RANGES[n][0], PART_RANGES[n][1] + 1))
                                   for n in self.categories]
         self.items = self._items({s: c for c, (_, s) in enumerate(pairs)})
 
-    def _items(self, category_of: Dict[str, int]) -> List[Tuple[Path, int]]:
+    def _items(self, category_of: dict[str, int]) -> list[tuple[Path, int]]:
         items = []
         for name in SPLITS[self.split]:
             for synset, shape in _read_split(self.root, name):

@@ -24,7 +24,7 @@ Only numpy is used for generation; torch is needed for :class:`SyntheticShapes`.
 from __future__ import annotations
 
 import operator
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ __all__ = [
     "SyntheticShapes",
 ]
 
-# --------------------------------------------------------------------------- constants
+# ---------------------------------------------------------------------------------- constants
 SPHERE_RADIUS = 1.0
 CUBE_HALF = 0.6
 CYLINDER_RADIUS = 0.5
@@ -47,10 +47,10 @@ CYLINDER_HALF_HEIGHT = 0.7
 TORUS_MAJOR = 0.7
 TORUS_MINOR = 0.25
 
-SPLITS: Dict[str, int] = {"train": 0, "val": 1, "test": 2}
+SPLITS: dict[str, int] = {"train": 0, "val": 1, "test": 2}
 """Allowed split names and the integer id mixed into the random seed."""
 
-DEFAULT_PER_CLASS: Dict[str, int] = {"train": 100, "val": 20, "test": 40}
+DEFAULT_PER_CLASS: dict[str, int] = {"train": 100, "val": 20, "test": 40}
 """Default number of samples per class for each split."""
 
 SCALE_RANGE = (0.6, 1.4)
@@ -60,9 +60,9 @@ OCCLUSION_PROB = 0.3
 OCCLUSION_FRACTION = (0.05, 0.25)
 
 Sampler = Callable[[int, np.random.Generator], np.ndarray]
-Part = Tuple[float, Sampler]
+Part = tuple[float, Sampler]
 
-# ------------------------------------------------------------------ surface primitives
+# ------------------------------------------------------------------------- surface primitives
 
 
 def _sample_parts(parts: Sequence[Part], n: int, rng: np.random.Generator) -> np.ndarray:
@@ -169,27 +169,27 @@ def _along_x(part: Part) -> Part:
     return area, lambda k, rng: f(k, rng)[:, [2, 0, 1]]
 
 
-# ------------------------------------------------------------------------ shape classes
+# ------------------------------------------------------------------------------ shape classes
 
 
-def _shape_sphere() -> List[Part]:
+def _shape_sphere() -> list[Part]:
     return [_sphere(SPHERE_RADIUS)]
 
 
-def _shape_cube() -> List[Part]:
+def _shape_cube() -> list[Part]:
     return [_box((CUBE_HALF,) * 3)]
 
 
-def _shape_cylinder() -> List[Part]:
+def _shape_cylinder() -> list[Part]:
     r, h = CYLINDER_RADIUS, CYLINDER_HALF_HEIGHT
     return [_tube(r, -h, h), _disk(r, -h), _disk(r, h)]
 
 
-def _shape_cone() -> List[Part]:
+def _shape_cone() -> list[Part]:
     return [_cone_side(0.7, -0.7, 0.7), _disk(0.7, -0.7)]
 
 
-def _shape_torus() -> List[Part]:
+def _shape_torus() -> list[Part]:
     big, small = TORUS_MAJOR, TORUS_MINOR
 
     def f(k, rng):
@@ -207,7 +207,7 @@ def _shape_torus() -> List[Part]:
     return [(4.0 * np.pi**2 * big * small, f)]
 
 
-def _shape_pyramid() -> List[Part]:
+def _shape_pyramid() -> list[Part]:
     a, z0, z1 = 0.7, -0.6, 0.6
     c = [(-a, -a, z0), (a, -a, z0), (a, a, z0), (-a, a, z0)]
     apex = (0.0, 0.0, z1)
@@ -216,17 +216,17 @@ def _shape_pyramid() -> List[Part]:
     return [_triangles(sides + base)]
 
 
-def _shape_plane() -> List[Part]:
+def _shape_plane() -> list[Part]:
     return [_box((0.9, 0.9, 0.02))]
 
 
-def _shape_capsule() -> List[Part]:
+def _shape_capsule() -> list[Part]:
     r, h = 0.35, 0.5
     return [_tube(r, -h, h), _sphere(r, (0.0, 0.0, h), half=1),
             _sphere(r, (0.0, 0.0, -h), half=-1)]
 
 
-def _shape_table() -> List[Part]:
+def _shape_table() -> list[Part]:
     parts = [_box((0.8, 0.55, 0.05), (0.0, 0.0, 0.35))]
     for x in (-0.7, 0.7):
         for y in (-0.45, 0.45):
@@ -234,24 +234,24 @@ def _shape_table() -> List[Part]:
     return parts
 
 
-def _shape_dumbbell() -> List[Part]:
+def _shape_dumbbell() -> list[Part]:
     r, c = 0.35, 0.7
     return [_sphere(r, (-c, 0.0, 0.0)), _sphere(r, (c, 0.0, 0.0)),
             _along_x(_tube(0.08, -(c - r), c - r))]
 
 
-def _shape_mushroom() -> List[Part]:
+def _shape_mushroom() -> list[Part]:
     cap, stem, z_bottom = 0.75, 0.2, -0.8
     return [_sphere(cap, half=1), _disk(cap, 0.0, inner=stem),
             _tube(stem, z_bottom, 0.0), _disk(stem, z_bottom)]
 
 
-def _shape_cross() -> List[Part]:
+def _shape_cross() -> list[Part]:
     long_, thin = 0.9, 0.12
     return [_box((long_, thin, thin)), _box((thin, long_, thin)), _box((thin, thin, long_))]
 
 
-_SHAPES: Dict[str, Callable[[], List[Part]]] = {
+_SHAPES: dict[str, Callable[[], list[Part]]] = {
     "sphere": _shape_sphere,
     "cube": _shape_cube,
     "cylinder": _shape_cylinder,
@@ -266,11 +266,11 @@ _SHAPES: Dict[str, Callable[[], List[Part]]] = {
     "cross": _shape_cross,
 }
 
-SHAPE_CLASSES: Tuple[str, ...] = tuple(_SHAPES)
+SHAPE_CLASSES: tuple[str, ...] = tuple(_SHAPES)
 """Names of the shape classes; the label of a class is its position in this tuple."""
 
 
-# ---------------------------------------------------------------------------- public API
+# --------------------------------------------------------------------------------- public API
 
 
 def _check_n_points(n_points) -> int:
@@ -289,7 +289,7 @@ def _check_split(split: str) -> int:
     return SPLITS[split]
 
 
-def _check_classes(classes: Sequence[str]) -> Tuple[str, ...]:
+def _check_classes(classes: Sequence[str]) -> tuple[str, ...]:
     names = tuple(classes)
     if not names:
         raise ValueError("classes must contain at least one shape name")
@@ -331,7 +331,7 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def _occlude(points: np.ndarray, rng: np.random.Generator,
-             fraction: Tuple[float, float] = OCCLUSION_FRACTION) -> np.ndarray:
+             fraction: tuple[float, float] = OCCLUSION_FRACTION) -> np.ndarray:
     """Drop the points beyond a random plane, then re-sample back to the input size.
 
     The plane has a uniformly random normal and is placed so that a fraction drawn from
@@ -362,7 +362,7 @@ def _normalize(points: np.ndarray) -> np.ndarray:
 
 
 def make_sample(index: int, split: str, n_points: int = 1024, seed: int = 0,
-                classes: Sequence[str] = SHAPE_CLASSES) -> Tuple[np.ndarray, int]:
+                classes: Sequence[str] = SHAPE_CLASSES) -> tuple[np.ndarray, int]:
     """Generate one augmented, labelled point cloud, deterministically.
 
     The label is ``index % len(classes)`` (so any contiguous range of indices is
@@ -413,7 +413,7 @@ class SyntheticShapes(Dataset):
     Items are ``dict(points=FloatTensor [n_points, 3], label=LongTensor [])``.
     """
 
-    def __init__(self, split: str = "train", size: Optional[int] = None,
+    def __init__(self, split: str = "train", size: int | None = None,
                  n_points: int = 1024, seed: int = 0,
                  classes: Sequence[str] = SHAPE_CLASSES):
         _check_split(split)
@@ -422,7 +422,7 @@ class SyntheticShapes(Dataset):
         self.seed = operator.index(seed)
         if self.seed < 0:
             raise ValueError(f"seed must be non-negative, got {seed}")
-        self.classes: List[str] = list(_check_classes(classes))
+        self.classes: list[str] = list(_check_classes(classes))
         self.num_classes = len(self.classes)
         if size is None:
             size = DEFAULT_PER_CLASS[split] * self.num_classes
@@ -434,7 +434,7 @@ class SyntheticShapes(Dataset):
     def __len__(self) -> int:
         return self.size
 
-    def __getitem__(self, i: int) -> Dict[str, torch.Tensor]:
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         j = operator.index(i)
         if j < 0:
             j += self.size

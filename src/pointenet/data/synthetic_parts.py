@@ -27,7 +27,7 @@ Global part ids are contiguous per category, as in ShapeNetPart. Pipeline of
 from __future__ import annotations
 
 import operator
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ from .transforms import normalize_unit_sphere
 
 __all__ = ["PART_NAMES", "CATEGORIES", "DEFAULT_PER_CATEGORY", "make_part_sample", "SyntheticParts"]
 
-PART_NAMES: Dict[str, Tuple[str, ...]] = {
+PART_NAMES: dict[str, tuple[str, ...]] = {
     "table": ("top", "legs"),
     "lamp": ("base", "stem", "shade"),
     "mushroom": ("cap", "stem"),
@@ -47,10 +47,10 @@ PART_NAMES: Dict[str, Tuple[str, ...]] = {
 }
 """Part names of each category, in local part order."""
 
-CATEGORIES: Tuple[str, ...] = tuple(PART_NAMES)
+CATEGORIES: tuple[str, ...] = tuple(PART_NAMES)
 """Category names; the category id is the position in this tuple."""
 
-DEFAULT_PER_CATEGORY: Dict[str, int] = {"train": 60, "val": 12, "test": 24}
+DEFAULT_PER_CATEGORY: dict[str, int] = {"train": 60, "val": 12, "test": 24}
 """Default number of samples per category for each split."""
 
 SCALE_RANGE = (0.8, 1.25)
@@ -58,12 +58,12 @@ ANISO_RANGE = (0.9, 1.1)
 SALT = 0x9A27  # keeps these streams apart from SyntheticShapes' streams of the same (seed, split, index)
 
 NormalFn = Callable[[np.ndarray], np.ndarray]
-Surface = Tuple[float, Callable, NormalFn]
+Surface = tuple[float, Callable, NormalFn]
 """``(area, sampler(k, rng) -> points [k, 3], normals(points [k, 3]) -> unit normals [k, 3])``."""
-Piece = Tuple[Surface, int]  # a surface and its local part id
+Piece = tuple[Surface, int]  # a surface and its local part id
 
 
-def _parts_of_category() -> List[List[int]]:
+def _parts_of_category() -> list[list[int]]:
     out, start = [], 0
     for names in PART_NAMES.values():
         out.append(list(range(start, start + len(names))))
@@ -71,10 +71,10 @@ def _parts_of_category() -> List[List[int]]:
     return out
 
 
-PARTS_OF_CATEGORY: List[List[int]] = _parts_of_category()
+PARTS_OF_CATEGORY: list[list[int]] = _parts_of_category()
 NUM_PARTS = sum(len(p) for p in PARTS_OF_CATEGORY)
 
-# ------------------------------------------------------------- surfaces with normals
+# ---------------------------------------------------------------------- surfaces with normals
 
 
 def _const(normal) -> NormalFn:
@@ -124,7 +124,7 @@ def _box_n(half, center) -> Surface:
     return (*_box(half, center), normals)
 
 
-def _fin_n(angle: float, r0: float, width: float, height: float, drop: float, thick: float) -> List[Surface]:
+def _fin_n(angle: float, r0: float, width: float, height: float, drop: float, thick: float) -> list[Surface]:
     """A triangular fin in the vertical plane at ``angle``, as two faces ``thick`` apart."""
     d = np.array([np.cos(angle), np.sin(angle), 0.0])
     m = np.array([-d[1], d[0], 0.0])  # normal of the fin's plane
@@ -132,10 +132,10 @@ def _fin_n(angle: float, r0: float, width: float, height: float, drop: float, th
     return [(*_triangles([tri + s * 0.5 * thick * m]), _const(s * m)) for s in (1.0, -1.0)]
 
 
-# ------------------------------------------------------------------------- categories
+# --------------------------------------------------------------------------------- categories
 
 
-def _table(rng) -> List[Piece]:
+def _table(rng) -> list[Piece]:
     tx, ty, tt = rng.uniform(0.6, 0.9), rng.uniform(0.4, 0.6), rng.uniform(0.03, 0.06)
     hl, lw = rng.uniform(0.3, 0.5), rng.uniform(0.04, 0.07)
     pieces = [(_box_n((tx, ty, tt), (0.0, 0.0, 2 * hl + tt)), 0)]
@@ -147,7 +147,7 @@ def _table(rng) -> List[Piece]:
     return pieces
 
 
-def _lamp(rng) -> List[Piece]:
+def _lamp(rng) -> list[Piece]:
     rb, hb, rs = rng.uniform(0.3, 0.45), rng.uniform(0.04, 0.1), rng.uniform(0.03, 0.05)
     top = hb + rng.uniform(0.6, 1.0)
     rsh, zsh, hsh = rng.uniform(0.3, 0.5), top - rng.uniform(0.1, 0.2), rng.uniform(0.3, 0.45)
@@ -156,13 +156,13 @@ def _lamp(rng) -> List[Piece]:
             (_cone_n(rsh, zsh, zsh + hsh), 2)]
 
 
-def _mushroom(rng) -> List[Piece]:
+def _mushroom(rng) -> list[Piece]:
     rc, rs, hs = rng.uniform(0.5, 0.8), rng.uniform(0.12, 0.25), rng.uniform(0.4, 0.8)
     return [(_hemisphere_n(rc, hs), 0), (_disk_n(rc, hs, False, inner=rs), 0),
             (_tube_n(rs, 0.0, hs), 1), (_disk_n(rs, 0.0, False), 1)]
 
 
-def _rocket(rng) -> List[Piece]:
+def _rocket(rng) -> list[Piece]:
     rb, length, nose = rng.uniform(0.12, 0.2), rng.uniform(1.0, 1.5), rng.uniform(0.25, 0.5)
     pieces = [(_tube_n(rb, 0.0, length), 0), (_disk_n(rb, 0.0, False), 0),
               (_cone_n(rb, length, length + nose), 1)]
@@ -173,14 +173,14 @@ def _rocket(rng) -> List[Piece]:
     return pieces
 
 
-_BUILDERS: Dict[str, Callable[[np.random.Generator], List[Piece]]] = {
+_BUILDERS: dict[str, Callable[[np.random.Generator], list[Piece]]] = {
     "table": _table, "lamp": _lamp, "mushroom": _mushroom, "rocket": _rocket,
 }
 
-# --------------------------------------------------------------------------- sampling
+# ----------------------------------------------------------------------------------- sampling
 
 
-def _sample_pieces(pieces: List[Piece], n: int, rng) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _sample_pieces(pieces: list[Piece], n: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Area-weighted samples of labelled surfaces: xyz ``[n, 3]``, normals ``[n, 3]`` float64,
     local part ids ``[n]`` int64, in random order."""
     areas = np.array([s[0] for s, _ in pieces])
@@ -201,7 +201,7 @@ def _rotation_z(angle: float) -> np.ndarray:
 
 
 def make_part_sample(index: int, split: str = "train", num_points: int = 1024,
-                     seed: int = 0) -> Tuple[np.ndarray, np.ndarray, int]:
+                     seed: int = 0) -> tuple[np.ndarray, np.ndarray, int]:
     """Generate one labelled object, deterministically from ``(seed, split, index)``.
 
     The category is ``index % len(CATEGORIES)``.
@@ -244,14 +244,14 @@ class SyntheticParts(Dataset):
     ``part_names`` (per category, its part names).
     """
 
-    def __init__(self, split: str = "train", size: Optional[int] = None, num_points: int = 1024,
+    def __init__(self, split: str = "train", size: int | None = None, num_points: int = 1024,
                  seed: int = 0):
         _check_split(split)
         self.split, self.num_points = split, _check_n_points(num_points)
         self.seed = operator.index(seed)
         if self.seed < 0:
             raise ValueError(f"seed must be non-negative, got {seed}")
-        self.categories: List[str] = list(CATEGORIES)
+        self.categories: list[str] = list(CATEGORIES)
         self.num_categories = len(self.categories)
         self.num_parts = NUM_PARTS
         self.parts_of_category = [list(p) for p in PARTS_OF_CATEGORY]
@@ -264,7 +264,7 @@ class SyntheticParts(Dataset):
     def __len__(self) -> int:
         return self.size
 
-    def __getitem__(self, i: int) -> Dict[str, torch.Tensor]:
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         j = operator.index(i)
         j = j + self.size if j < 0 else j
         if not 0 <= j < self.size:

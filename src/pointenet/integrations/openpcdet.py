@@ -67,8 +67,7 @@ SNIPPET = "openpcdet_pointrcnn.yaml"
 _DSE_FIELDS = ("features", "logits", "prob", "distance_factor", "distance_logits", "distance_target")
 
 
-# --------------------------------------------------------------------------------------------
-# labels
+# ------------------------------------------------------------------------------------- labels
 
 
 def _frame_rows(batch_idx: torch.Tensor, batch_size: int, name: str) -> list[torch.Tensor]:
@@ -137,8 +136,7 @@ def foreground_from_gt_boxes(point_coords: torch.Tensor, gt_boxes: torch.Tensor,
     return out
 
 
-# --------------------------------------------------------------------------------------------
-# the backbone wrapper (plain PyTorch)
+# ------------------------------------------------------- the backbone wrapper (plain PyTorch)
 
 
 def non_leaf_parameters(module: nn.Module) -> list[str]:
@@ -206,7 +204,7 @@ class PointeNetBackboneWrapper(nn.Module):
         self.forward_ret_dict: dict = {}
         self.label_source: str | None = None
 
-    # ---------------------------------------------------------------- forward
+    # -------------------------------------------------------------------------------- forward
     def forward(self, batch_dict: dict) -> dict:
         if self.backbone is not None:
             batch_dict = self.backbone(batch_dict)
@@ -279,7 +277,7 @@ class PointeNetBackboneWrapper(nn.Module):
             rows["dse_" + f] = cat(lambda o, f=f: None if o["dse"] is None else getattr(o["dse"], f))
         return rows
 
-    # ---------------------------------------------------------------- loss
+    # ----------------------------------------------------------------------------------- loss
     def foreground_labels(self, labels: torch.Tensor | None = None, point_head: nn.Module | None = None) -> torch.Tensor:
         """DSE targets ``[T]`` (1 / 0 / -1, ``point_coords`` order) of the last forward.
 
@@ -343,8 +341,7 @@ def _as_plugin_output(flat: dict[str, torch.Tensor | None]) -> dict:
             "dse": dse}
 
 
-# --------------------------------------------------------------------------------------------
-# OpenPCDet-facing classes
+# ------------------------------------------------------------------- OpenPCDet-facing classes
 
 
 def _get(cfg, key: str, default=None):

@@ -61,7 +61,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional, Sequence, Union
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -70,9 +70,9 @@ from ..data.kitti_label import DIFFICULTIES, empty_annotation, read_label
 __all__ = ["MIN_OVERLAP", "NEIGHBOURS", "METRICS", "N_SAMPLE_PTS", "image_box_overlap", "box_overlaps",
            "get_thresholds", "kitti_eval", "evaluate_folder", "format_table"]
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 #: ``{class: {"3d_r40": {"easy": AP, "moderate": AP, "hard": AP}, ...}}``, AP in percent.
-APResult = Dict[str, Dict[str, Dict[str, float]]]
+APResult = dict[str, dict[str, dict[str, float]]]
 
 #: Minimum overlap (strictly exceeded) for a match, the same for the bbox, bev and 3d metrics.
 #: Car / Pedestrian / Cyclist are the devkit's; Van / Person_sitting / Truck those of the python port.
@@ -91,7 +91,7 @@ _MAX_MIN_HEIGHT = max(v[0] for v in DIFFICULTIES.values())
 _CHUNK_ELEMS = 1 << 21  # frames are processed in padded chunks of about this many [F, T, D] cells
 
 
-# --------------------------------------------------------------------------------------- overlaps
+# ----------------------------------------------------------------------------------- overlaps
 
 def image_box_overlap(boxes: np.ndarray, query: np.ndarray, criterion: int = -1) -> np.ndarray:
     """Pairwise overlap of 2D image boxes, the devkit's ``imageBoxOverlap``.
@@ -125,7 +125,7 @@ def image_box_overlap(boxes: np.ndarray, query: np.ndarray, criterion: int = -1)
         return np.where(hit, inter / np.where(hit, denom, 1.0), 0.0)
 
 
-def _boxes_3d(ann: Dict[str, np.ndarray]) -> np.ndarray:
+def _boxes_3d(ann: dict[str, np.ndarray]) -> np.ndarray:
     """``[N, 7]`` (x, z, up, l, w, h, -ry) of KITTI camera-frame boxes, z-up for :mod:`~pointenet.ops.boxes`.
 
     BEV plane = camera ``(x, z)``; ``up = -y_cam + h/2`` is the centre height (the box spans
@@ -179,7 +179,7 @@ def _pair_overlaps(d_box2d: np.ndarray, g_box2d: np.ndarray, d_box3d: np.ndarray
     return out
 
 
-def box_overlaps(gt: Dict[str, np.ndarray], dt: Dict[str, np.ndarray], metric: str) -> np.ndarray:
+def box_overlaps(gt: dict[str, np.ndarray], dt: dict[str, np.ndarray], metric: str) -> np.ndarray:
     """Overlap of every detection with every ground-truth object of one frame.
 
     Args:
@@ -200,7 +200,7 @@ def box_overlaps(gt: Dict[str, np.ndarray], dt: Dict[str, np.ndarray], metric: s
     return _pair_overlaps(d2[jj], g2[ii], d3[jj], g3[ii], metric).reshape(d, g)
 
 
-# ------------------------------------------------------------------------------------ thresholds
+# --------------------------------------------------------------------------------- thresholds
 
 def get_thresholds(scores: Sequence[float], num_gt: int, num_sample_pts: int = N_SAMPLE_PTS) -> np.ndarray:
     """Score thresholds at (about) evenly spaced recall steps, the devkit's ``getThresholds``.
@@ -224,7 +224,7 @@ def get_thresholds(scores: Sequence[float], num_gt: int, num_sample_pts: int = N
     right = np.empty_like(left)  # recall with score i+1 kept, (i+2)/n; the last uses its own
     right[:-1], right[-1] = left[1:], left[-1]
     step = 1 / (num_sample_pts - 1.0)
-    out: List[float] = []
+    out: list[float] = []
     current, start = 0.0, 0
     while start < n and len(out) < num_sample_pts:
         keep = ~((right[start:] - current) < (current - left[start:]))
@@ -236,12 +236,12 @@ def get_thresholds(scores: Sequence[float], num_gt: int, num_sample_pts: int = N
     return np.asarray(out, dtype=np.float64)
 
 
-# -------------------------------------------------------------------------------------- matching
+# ----------------------------------------------------------------------------------- matching
 
 class _Frame:
     """One frame's arrays, restricted to the evaluated classes (and their neighbours)."""
 
-    def __init__(self, index: int, gt: Dict[str, np.ndarray], dt: Dict[str, np.ndarray],
+    def __init__(self, index: int, gt: dict[str, np.ndarray], dt: dict[str, np.ndarray],
                  classes: Sequence[str]):
         _check(gt, _GT_KEYS, f"ground truth of frame {index}")
         _check(dt, _DT_KEYS, f"detections of frame {index}")
@@ -272,14 +272,14 @@ class _Frame:
         self.d_score = np.asarray(dsub["score"], dtype=np.float64)
         self.g_box2d, self.d_box2d = gbox, dbox
         self.g_box3d, self.d_box3d = _boxes_3d(gsub), _boxes_3d(dsub)
-        self.overlaps: Dict[str, np.ndarray] = {}  # metric -> [D, G], filled by _fill_overlaps
+        self.overlaps: dict[str, np.ndarray] = {}  # metric -> [D, G], filled by _fill_overlaps
         dc = np.asarray(gt["bbox"], dtype=np.float64).reshape(-1, 4)[gname == "dontcare"]
         # largest share of each detection's 2D box covered by one DontCare region
         self.dc_cover = (image_box_overlap(dbox, dc, 0).max(axis=1) if len(dc)
                          else np.zeros(len(dbox)))
 
 
-def _fill_overlaps(frames: List[_Frame]) -> None:
+def _fill_overlaps(frames: list[_Frame]) -> None:
     """Every frame's ``[D, G]`` overlaps, computed at once for the pairs that can ever match.
 
     A detection of class ``c`` can only be matched to ground truth of ``c`` or its neighbour, a
@@ -321,8 +321,8 @@ def _check(ann, keys, what) -> None:
 class _Chunk:
     """Frames padded to common sizes: detections ``[F, D]``, ground truth ``[F, G]``."""
 
-    def __init__(self, frames: List[_Frame], gsel: List[np.ndarray], gcls: List[np.ndarray],
-                 dsel: List[np.ndarray], dcls: List[np.ndarray]):
+    def __init__(self, frames: list[_Frame], gsel: list[np.ndarray], gcls: list[np.ndarray],
+                 dsel: list[np.ndarray], dcls: list[np.ndarray]):
         f = len(frames)
         self.D = d = max((len(s) for s in dsel), default=0)
         self.G = g = max((len(s) for s in gsel), default=0)
@@ -353,7 +353,7 @@ class _Chunk:
                 self.overlaps[m][r, :nd, :ng] = fr.overlaps[m][np.ix_(ds, gs)]
 
 
-def _chunks(frames: List[_Frame], cls: str) -> List[_Chunk]:
+def _chunks(frames: list[_Frame], cls: str) -> list[_Chunk]:
     """The frames' detections and ground truth of ``cls`` (and its neighbour), in padded chunks."""
     neighbour = NEIGHBOURS.get(cls)
     gsel, gcls, dsel, dcls = [], [], [], []
@@ -413,7 +413,7 @@ def _first_pass(ch: _Chunk, cand: np.ndarray, ig_gt: np.ndarray, ig_det: np.ndar
 
 
 def _second_pass(ch: _Chunk, cand: np.ndarray, overlaps: np.ndarray, ig_gt: np.ndarray,
-                 ig_det: np.ndarray, dc_hit: Optional[np.ndarray], thresholds: np.ndarray):
+                 ig_det: np.ndarray, dc_hit: np.ndarray | None, thresholds: np.ndarray):
     """``tp, fp, fn`` (each ``[T]``) with only detections scoring >= each threshold taking part."""
     t = len(thresholds)
     tp, fp, fn = np.zeros(t, np.int64), np.zeros(t, np.int64), np.zeros(t, np.int64)
@@ -449,7 +449,7 @@ def _second_pass(ch: _Chunk, cand: np.ndarray, overlaps: np.ndarray, ig_gt: np.n
     return tp, fp, fn
 
 
-def _average_precision(tp: np.ndarray, fp: np.ndarray) -> Dict[str, float]:
+def _average_precision(tp: np.ndarray, fp: np.ndarray) -> dict[str, float]:
     """AP R11 and R40 (percent) from the counts at each threshold.  A threshold with neither a
     true nor a false positive (possible only in contrived cases) gets precision 0, where the
     devkit would divide 0 by 0."""
@@ -474,7 +474,7 @@ def _canonical_class(name: str) -> str:
     raise ValueError(f"cannot evaluate class {name!r}; supported: {', '.join(MIN_OVERLAP)}")
 
 
-def kitti_eval(gt_annos: Sequence[Dict[str, np.ndarray]], dt_annos: Sequence[Dict[str, np.ndarray]],
+def kitti_eval(gt_annos: Sequence[dict[str, np.ndarray]], dt_annos: Sequence[dict[str, np.ndarray]],
                classes: Iterable[str] = ("Car", "Pedestrian", "Cyclist")) -> APResult:
     """KITTI AP of detections against ground truth, frame by frame (devkit semantics, see module doc).
 
@@ -508,7 +508,7 @@ def kitti_eval(gt_annos: Sequence[Dict[str, np.ndarray]], dt_annos: Sequence[Dic
     for cls in names:
         min_ov = next(v for k, v in MIN_OVERLAP.items() if k.lower() == cls)
         chunks = _chunks(frames, cls)
-        per: Dict[str, Dict[str, float]] = {k: {} for k in _KEY_ORDER}
+        per: dict[str, dict[str, float]] = {k: {} for k in _KEY_ORDER}
         for metric in METRICS:
             cands = [ch.overlaps[metric] > min_ov for ch in chunks]
             for ch, c in zip(chunks, cands):
@@ -534,7 +534,7 @@ def kitti_eval(gt_annos: Sequence[Dict[str, np.ndarray]], dt_annos: Sequence[Dic
     return result
 
 
-# ------------------------------------------------------------------------------------------ files
+# -------------------------------------------------------------------------------------- files
 
 def _frame_id(f) -> str:
     if isinstance(f, (int, np.integer)):
@@ -547,7 +547,7 @@ def _frame_id(f) -> str:
     return s
 
 
-def evaluate_folder(label_dir: PathLike, result_dir: PathLike, frame_ids: Optional[Iterable] = None,
+def evaluate_folder(label_dir: PathLike, result_dir: PathLike, frame_ids: Iterable | None = None,
                     classes: Iterable[str] = ("Car", "Pedestrian", "Cyclist")) -> APResult:
     """KITTI AP of a folder of result files against a folder of label files.
 

@@ -17,7 +17,7 @@ Instance mIoU (``inst_miou``) is the mean of the shape IoUs over all shapes; cla
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Sequence
+from typing import Sequence
 
 import torch
 
@@ -117,7 +117,7 @@ class IoUAccumulator:
     """
 
     def __init__(self, parts_of_category: Sequence[Sequence[int]],
-                 category_names: Optional[Sequence[str]] = None, protocol: str = "pointnet2"):
+                 category_names: Sequence[str] | None = None, protocol: str = "pointnet2"):
         self.protocol = _check_protocol(protocol)
         self.parts_of_category = [list(p) for p in parts_of_category]
         count = len(self.parts_of_category)
@@ -130,8 +130,8 @@ class IoUAccumulator:
 
     def reset(self) -> None:
         """Forget everything accumulated so far."""
-        self._ious: List[torch.Tensor] = []
-        self._cats: List[torch.Tensor] = []
+        self._ious: list[torch.Tensor] = []
+        self._cats: list[torch.Tensor] = []
         self._correct = self._total = 0
 
     def update(self, pred: torch.Tensor, target: torch.Tensor, category: torch.Tensor) -> None:
@@ -144,7 +144,7 @@ class IoUAccumulator:
         self._correct += int((pred == target).sum())
         self._total += target.numel()
 
-    def compute(self) -> Dict[str, object]:
+    def compute(self) -> dict[str, object]:
         """``dict(inst_miou, cls_miou, per_category={name: miou}, accuracy)``, floats in [0, 1].
 
         ``per_category`` lists only categories with at least one shape; all values are 0.0 (and

@@ -38,9 +38,7 @@ _NMS_BLOCK = 512
 DEFAULT_POINT_BLOCK = 1 << 20
 
 
-# --------------------------------------------------------------------------------------------
-# validation and small helpers
-# --------------------------------------------------------------------------------------------
+# --------------------------------------------------------------- validation and small helpers
 
 def _bev(boxes: torch.Tensor) -> torch.Tensor:
     """``[..., 5|7]`` -> ``[..., 5]`` (x, y, l, w, yaw)."""
@@ -76,9 +74,7 @@ def enlarge_boxes(boxes: torch.Tensor, margin) -> torch.Tensor:
     return out
 
 
-# --------------------------------------------------------------------------------------------
-# corners
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------ corners
 
 _SIGN_L = (0.5, 0.5, -0.5, -0.5)
 _SIGN_W = (-0.5, 0.5, 0.5, -0.5)
@@ -127,9 +123,7 @@ def box_corners(boxes: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.cat([xy, z0], -1), torch.cat([xy, z1], -1)], -2)
 
 
-# --------------------------------------------------------------------------------------------
-# points in boxes
-# --------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------- points in boxes
 
 def _points_in_boxes_block(points: torch.Tensor, boxes: torch.Tensor, cos: torch.Tensor,
                            sin: torch.Tensor, eps: float) -> torch.Tensor:
@@ -212,9 +206,7 @@ def points_in_boxes_index(points: torch.Tensor, boxes: torch.Tensor, eps: float 
     return out
 
 
-# --------------------------------------------------------------------------------------------
-# exact rotated-rectangle intersection
-# --------------------------------------------------------------------------------------------
+# ------------------------------------------------------- exact rotated-rectangle intersection
 
 def _shoelace(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Signed area of closed polygons with vertex coordinates ``x, y [P, V]`` (repeated vertices
@@ -375,9 +367,7 @@ def _prepare_pair(a: torch.Tensor, b: torch.Tensor, dims: tuple[int, ...], align
     return a.double(), b.double(), _result_dtype(a, b)
 
 
-# --------------------------------------------------------------------------------------------
-# IoU
-# --------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------- IoU
 
 def bev_iou(a: torch.Tensor, b: torch.Tensor, max_pairs: int | None = None) -> torch.Tensor:
     """Rotated BEV IoU of all pairs, by exact polygon intersection.
@@ -453,9 +443,7 @@ def iou_3d_aligned(a: torch.Tensor, b: torch.Tensor, max_pairs: int | None = Non
     return _ratio(inter, _volume(a) + _volume(b) - inter).to(dtype)
 
 
-# --------------------------------------------------------------------------------------------
-# NMS
-# --------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------- NMS
 
 def nms_rotated(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float,
                 max_out: int | None = None, max_pairs: int | None = None) -> torch.Tensor:

@@ -65,8 +65,7 @@ def gt_labels(names, classes) -> torch.Tensor:
     return torch.tensor([lookup.get(str(n), -1) for n in names], dtype=torch.long)
 
 
-# --------------------------------------------------------------------------------------------
-# augmentation
+# ------------------------------------------------------------------------------- augmentation
 
 
 def augment_scene(points: torch.Tensor, boxes: list[torch.Tensor], train_cfg: dict[str, Any],
@@ -102,8 +101,7 @@ def augment_scene(points: torch.Tensor, boxes: list[torch.Tensor], train_cfg: di
     return points, boxes
 
 
-# --------------------------------------------------------------------------------------------
-# training
+# ----------------------------------------------------------------------------------- training
 
 
 def training_loss(model: nn.Module, batch: dict, train_cfg: dict[str, Any], generator: torch.Generator,
@@ -121,8 +119,7 @@ def training_loss(model: nn.Module, batch: dict, train_cfg: dict[str, Any], gene
     return out["loss"], int(out["seg_correct"]), max(int(out["seg_count"]), 1)
 
 
-# --------------------------------------------------------------------------------------------
-# detections -> KITTI annotations
+# ------------------------------------------------------------ detections -> KITTI annotations
 
 
 def detections_to_annotation(boxes, names, scores, calib, image_size) -> dict[str, np.ndarray]:
@@ -165,8 +162,7 @@ def predict(model: nn.Module, loader, progress: bool = False):
             yield (frame, *_numpy_detections(det, classes), det)
 
 
-# --------------------------------------------------------------------------------------------
-# evaluation
+# --------------------------------------------------------------------------------- evaluation
 
 
 def _planar_range(ann: dict) -> np.ndarray:

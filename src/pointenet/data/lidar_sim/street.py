@@ -128,8 +128,7 @@ def generate_street(rng: np.random.Generator):
     return st.objects, st.distract, st.road
 
 
-# --------------------------------------------------------------------------------------------
-# what stands along the road
+# ----------------------------------------------------------------- what stands along the road
 
 
 def _add_frontage(st: Street, side: int) -> None:
@@ -207,8 +206,7 @@ def _add_clutter(st: Street) -> None:
             st.distract.append((box_part(x, y, 0.0, h, l, w), rng.uniform(0.1, 0.6), 0.0))
 
 
-# --------------------------------------------------------------------------------------------
-# labelled objects
+# --------------------------------------------------------------------------- labelled objects
 
 
 def _add_parked_row(st: Street, side: int) -> None:
@@ -286,8 +284,7 @@ def _add_cyclists(st: Street) -> None:
         st.add_object("Cyclist", rng.uniform(-10, 50), side * (st.travel - rng.uniform(0.4, 1.0)), yaw, 0.4)
 
 
-# --------------------------------------------------------------------------------------------
-# from the road frame to the LiDAR frame
+# ----------------------------------------------------- from the road frame to the LiDAR frame
 
 
 def road_to_lidar(x, y, road):

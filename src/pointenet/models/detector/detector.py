@@ -112,7 +112,7 @@ class PointRCNN(nn.Module):
         n = self.backbone.min_points
         return max(n, self.plugin.min_points()) if self.plugin is not None else n
 
-    # ---------------------------------------------------------------- shared
+    # --------------------------------------------------------------------------------- shared
     def point_features(self, points: torch.Tensor):
         """``points [B, N, 3+]`` -> ``(features [B, N, C_b + C_p], plug-in output dict or None)``;
         row ``i`` of the features belongs to point ``i``."""
@@ -162,7 +162,7 @@ class PointRCNN(nn.Module):
         score), ``rois [R, 7]`` -> ``(pooled [R, S, 6 + C] in canonical coordinates, empty [R])``."""
         return pool_roi_points(points[:, :self.in_channels], feat, seg, rois, self.rcnn_cfg, generator)
 
-    # ---------------------------------------------------------------- forward
+    # -------------------------------------------------------------------------------- forward
     def forward(self, points: torch.Tensor, gt_boxes=None, gt_labels=None):
         if self.training:
             if gt_boxes is None or gt_labels is None:
@@ -190,7 +190,7 @@ class PointRCNN(nn.Module):
             out["seg_count"] = int(valid.sum())
         return out
 
-    # ---------------------------------------------------------------- stage 2, training
+    # ---------------------------------------------------------------------- stage 2, training
     def _rcnn_loss(self, points, feat, cls, reg, gt_boxes, gt_labels) -> dict:
         c = self.rcnn_cfg
         seg = cls.detach().sigmoid().max(-1).values
@@ -209,7 +209,7 @@ class PointRCNN(nn.Module):
         rcls, rreg = self.refine(pooled)
         return rcnn_loss(self.residual, c, rcls, rreg, rois, iou, matched, empty)
 
-    # ---------------------------------------------------------------- inference
+    # ------------------------------------------------------------------------------ inference
     @torch.no_grad()
     def _detect(self, points: torch.Tensor) -> list[dict]:
         feat, plug, cls, reg = self._stage1(points)
@@ -243,7 +243,7 @@ class PointRCNN(nn.Module):
         keep = keep[nms_rotated(boxes[keep], scores[keep], c["nms_thresh"], max_out=int(c["max_detections"]))]
         return {"boxes": boxes[keep], "scores": scores[keep], "labels": labels[keep]}
 
-    # ---------------------------------------------------------------- for `pointenet info`
+    # ------------------------------------------------------------------- for `pointenet info`
     def example_inputs(self, batch: int, training: bool = False):
         """A synthetic frame per batch element (ground, one car of points) for shape/FLOP reports:
         ``(points [B, num_points, in_channels],)`` plus, with ``training``, one box and label per frame."""
