@@ -80,7 +80,8 @@ def test_ddp_reproduces_the_single_process_loss_curve(tmp_path, task):
 
 
 def _sync_bn_worker(rank, world, port, x, out):
-    from pointenet.nn.layers import LinearBN, sync_batchnorm
+    from pointenet.nn.fused import sync_batchnorm
+    from pointenet.nn.layers import LinearBN
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     dist.init_process_group("gloo", rank=rank, world_size=world)
@@ -99,7 +100,7 @@ def _sync_bn_worker(rank, world, port, x, out):
 
 
 def _ddp_step_worker(rank, world, port, x, target, out):
-    from pointenet.nn.layers import sync_batchnorm
+    from pointenet.nn.fused import sync_batchnorm
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     dist.init_process_group("gloo", rank=rank, world_size=world)

@@ -41,13 +41,3 @@ def test_load_pretrained_refuses_model_arguments():
     with pytest.raises(ValueError, match="takes no model arguments .got num_classes"):
         load_pretrained("modelnet10", num_classes=5)
 
-
-def test_create_model_pretrained_is_the_shipped_model():
-    import torch
-
-    from pointenet.models import create_model, load_pretrained
-
-    a, b = create_model("modelnet10", pretrained=True), load_pretrained("modelnet10")
-    x = torch.rand(2, 512, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
-    assert not a.training and a.classes == b.classes
-    torch.testing.assert_close(a(x), b(x), rtol=0, atol=0)

@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from ..data.build import build_split, data_options, points_per_cloud
 from ..models import create_model
-from ..nn.layers import sync_batchnorm
+from ..nn.fused import sync_batchnorm
 from ..tasks import task_for
 from .checkpoint import error_detail, load_checkpoint, model_from_checkpoint, require, save_checkpoint
 from .distributed import (all_reduce_sum, barrier, broadcast_from_main, init_distributed,

@@ -6,7 +6,8 @@ import torch
 from torch import nn
 
 from ..nn import MGE, LinearBN, ResidualBlock, max_mean_pool
-from ..nn.layers import in_place_eval, residual_chain_
+from ..nn.fused import in_place_eval
+from ..nn.layers import residual_chain_
 from ..ops import three_nn_interpolate
 from .inputs import check_input, feature_channels, input_features
 from .registry import register_model

@@ -77,18 +77,12 @@ def load_preset(name: str) -> dict[str, Any]:
     return yaml.safe_load(text)
 
 
-def create_model(name: str | None = None, preset: str | None = None, pretrained: bool = False,
-                 **kwargs) -> nn.Module:
+def create_model(name: str | None = None, preset: str | None = None, **kwargs) -> nn.Module:
     """Build a registered model from a preset, keyword arguments, or both (kwargs win).
 
-    ``create_model(preset="modelnet40")`` takes the model name from the preset;
-    ``create_model("modelnet10", pretrained=True)`` is the shipped model of that name, in eval mode
-    with its labels attached (:func:`~pointenet.models.pretrained.load_pretrained`).
+    ``create_model(preset="modelnet40")`` takes the model name from the preset. Shipped weights:
+    :func:`~pointenet.models.pretrained.load_pretrained`.
     """
-    if pretrained:
-        from .pretrained import load_pretrained
-
-        return load_pretrained(preset or name, **kwargs)
     args: dict[str, Any] = {}
     if preset is not None:
         spec = dict(load_preset(preset)["model"])
