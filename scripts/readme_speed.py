@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import tempfile
-import time
 import warnings
 from pathlib import Path
 from typing import Callable
@@ -48,17 +47,10 @@ README_MAX_REL_DIFF = "1.2e-6"
 
 
 def interleaved(fns: dict[str, Callable[[], object]], runs: int) -> dict[str, tuple[float, float]]:
-    """``{name: (min, median) seconds}`` of ``runs`` calls of each function, one of each in turn,
-    after one warm-up call each."""
-    for fn in fns.values():
-        fn()
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(runs):
-        for name, fn in fns.items():
-            start = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - start)
-    return {k: (min(v), statistics.median(v)) for k, v in times.items()}
+    """``{name: (min, median) seconds}`` of ``runs`` interleaved calls of each function."""
+    from pointenet.benchmarks.runner import interleaved_times
+
+    return {k: (min(v), statistics.median(v)) for k, v in interleaved_times(fns, runs).items()}
 
 
 def bench_rows(repeat: int, memory: bool) -> list[tuple[str, str, str]]:

@@ -17,7 +17,9 @@ from ..models import create_model
 from .reference import perturb_, reference_from
 
 
-def _median_times(fns: dict[str, Callable[[], None]], repeat: int) -> dict[str, float]:
+def interleaved_times(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, list[float]]:
+    """Seconds of ``repeat`` calls of each function, one of each in turn (so that load changes hit
+    every function alike), after one warm-up call each; CUDA is synchronised after each call."""
     for fn in fns.values():  # warm-up
         fn()
     times: dict[str, list[float]] = {k: [] for k in fns}
@@ -28,7 +30,11 @@ def _median_times(fns: dict[str, Callable[[], None]], repeat: int) -> dict[str, 
             if torch.cuda.is_available():
                 torch.cuda.synchronize()
             times[k].append(time.perf_counter() - start)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return times
+
+
+def _median_times(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, float]:
+    return {k: statistics.median(v) for k, v in interleaved_times(fns, repeat).items()}
 
 
 def sample_inputs(model: torch.nn.Module, batch: int, generator: torch.Generator,
