@@ -12,22 +12,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import torch
 
 
-def _time(fn, repeats: int) -> list[float]:
-    fn()  # warm-up
-    out = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - start)
-    return out
-
-
 def main() -> None:
+    from pointenet.benchmarks.runner import interleaved_times
     from pointenet.engine.checkpoint import open_model
     from pointenet.tasks.classification import predict_logits, predict_probabilities, vote_views
 
@@ -53,11 +43,8 @@ def main() -> None:
             "separate": lambda: [model(views[i * B:(i + 1) * B]) for i in range(V + 1)],
             "ensemble": lambda: predict_probabilities([model, model], pts, V, g, kinds),
         }
-        times = {k: [] for k in cases}
-        with torch.no_grad():
-            for _ in range(args.repeats):  # interleaved, so that load changes hit every case alike
-                for k, fn in cases.items():
-                    times[k] += _time(fn, 1)
+        with torch.no_grad():  # interleaved, so that load changes hit every case alike
+            times = interleaved_times(cases, args.repeats)
         ms = {k: 1000 * statistics.median(v) / B for k, v in times.items()}
         cells = [f"{ms['one']:.1f}"] + [f"{ms[k]:.1f} ({ms[k] / ms['one']:.1f}x)"
                                          for k in ("batched", "separate", "ensemble")]
