@@ -5,7 +5,7 @@ small rotations about the up axis, noise), each shifted score averaged over seed
     python scripts/validation_protocol.py --data folder:ROOT/modelnet10 --model modelnet10 \
         --checkpoint runs/a/best.pt [--voting 10 --vote-kinds scale,rotate,resample] [--json]
 
-Prints one row per classifier (OA, with mAcc in the JSON): ``clean`` (the first 512 points as
+Prints one row per classifier (OA, with mAcc in the JSON): ``clean`` (the model's points, first rows as
 stored), one column per perturbation, and ``shifted``: the mean over seeds of the combined shift
 ``resample,scale,rotate,jitter`` and of ``density,scale,rotate,jitter``; ``shifted`` is the figure
 recipes are chosen by. Shapes are read with 1,024 points so that resampling has points to draw from.
@@ -36,11 +36,14 @@ def score(model, data: str, cfg: dict, perturb=(), seed: int = 0, voting: int = 
     return {"oa": res["oa"], "macc": res["macc"]}
 
 
-def protocol(model, data: str, cfg: dict, seeds: int = 3, voting: int = 0, kinds=("scale",)) -> dict:
-    """All figures of one classifier (or ensemble: a list of models)."""
+def protocol(model, data: str, cfg: dict, seeds: int = 3, voting: int = 0, kinds=("scale",),
+             single: bool = True) -> dict:
+    """All figures of one classifier (or ensemble: a list of models); ``single=False`` leaves out
+    the one-perturbation columns (clean and shifted only)."""
     start = time.perf_counter()
-    row = {"clean": score(model, data, cfg, voting=voting, kinds=kinds, points=512)}
-    for p in SINGLE:
+    points = int(cfg["model"].get("num_points", 512))
+    row = {"clean": score(model, data, cfg, voting=voting, kinds=kinds, points=points)}
+    for p in SINGLE if single else ():
         row[p] = score(model, data, cfg, (p,), 0, voting, kinds)
     shifted = [score(model, data, cfg, c, s, voting, kinds) for c in COMBINED for s in range(seeds)]
     row["shifted"] = {m: sum(r[m] for r in shifted) / len(shifted) for m in ("oa", "macc")}
@@ -60,19 +63,20 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--voting", type=int, default=0)
     ap.add_argument("--vote-kinds", default="scale")
+    ap.add_argument("--shifted-only", action="store_true", help="clean and shifted columns only")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    kinds = tuple(args.vote_kinds.split(","))
+    kinds, single = tuple(args.vote_kinds.split(",")), not args.shifted_only
     opened = [open_model(None, m) for m in args.model] + [open_model(c, None) for c in args.checkpoint]
-    rows = {name: protocol(m, args.data, ckpt["config"], args.seeds, args.voting, kinds)
+    rows = {name: protocol(m, args.data, ckpt["config"], args.seeds, args.voting, kinds, single)
             for m, ckpt, name in opened}
     if args.ensemble and len(opened) > 1:
         rows["ensemble"] = protocol([m for m, _, _ in opened], args.data, opened[0][1]["config"],
-                                    args.seeds, args.voting, kinds)
+                                    args.seeds, args.voting, kinds, single)
     if args.json:
         print(json.dumps(rows))
         return
-    cols = ["clean", *SINGLE, "shifted"]
+    cols = ["clean", *(SINGLE if single else ()), "shifted"]
     print("| classifier | " + " | ".join(cols) + " | seconds |")
     print("| --- |" + " --- |" * (len(cols) + 1))
     for name, row in rows.items():

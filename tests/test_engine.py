@@ -355,3 +355,41 @@ def test_configuration_page_lists_every_declared_key():
         table = table[:table.index("\n## ")]
         missing = [k for k in section.keys() if f"`{k}`" not in table]
         assert not missing, (section.NAME, missing)
+
+
+def _folder_tree(root: Path, per_class: int = 10) -> Path:
+    """Two classes of 64-point clouds (``<class>/train/*.xyz``): round and flat blobs."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    for name, squash in (("round", 1.0), ("flat", 0.15)):
+        (root / name / "train").mkdir(parents=True)
+        for i in range(per_class):
+            np.savetxt(root / name / "train" / f"{i}.xyz", rng.normal(size=(64, 3)) * [1, 1, squash])
+    return root
+
+
+def test_val_fraction_zero_trains_on_every_shape_and_keeps_the_last_epoch(tmp_path):
+    """``data.val_fraction=0``: every train file is trained on, no validation runs, and ``best.pt``
+    is the last epoch's weights (a final model trained for a fixed epoch count)."""
+    from pointenet.cli.main import main
+    from pointenet.data.build import build_split
+
+    data, out = _folder_tree(tmp_path / "data"), tmp_path / "run"
+    args = ["--preset", "modelnet10", "--data", f"folder:{data}", "--out", str(out), "--no-progress",
+            *[a for a in TINY if a.startswith("model.")], "data.num_points=64", "model.num_points=64",
+            "data.val_fraction=0", "train.epochs=3", "train.batch_size=4"]
+    assert main(["train", *args]) == 0
+    cfg = load_checkpoint(out / "last.pt")["config"]
+    assert len(build_split(cfg, "train")) == 20 and len(build_split(cfg, "val")) == 0
+    with (out / "log.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["epoch"] for r in rows] == ["1", "2", "3"] and all(r["val_oa"] == "" for r in rows)
+    best, last = load_checkpoint(out / "best.pt"), load_checkpoint(out / "last.pt")
+    assert best["epoch"] == last["epoch"] == 3
+    assert all(torch.equal(best["model"][k], last["model"][k]) for k in last["model"])
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["best_epoch"] == 3 and metrics["val_oa"] is None
+    # the default carves 10 % of each class out of train
+    cfg["data"].pop("val_fraction")
+    assert len(build_split(cfg, "train")) == 18 and len(build_split(cfg, "val")) == 2

@@ -71,6 +71,6 @@ def _check_out(out: Path, resume: bool, overwrite: bool) -> None:
 def summary_line(metrics: dict, names) -> str:
     """``done: best val OA 0.9800 (epoch 23), test OA ...`` for whatever the task logs."""
     show = lambda split: ", ".join(f"{split} {m} {metrics[f'{split}_{m}']:.4f}" for m in names  # noqa: E731
-                                   if f"{split}_{m}" in metrics)
-    line = f"done: best epoch {metrics['best_epoch']}: {show('val')}"
+                                   if metrics.get(f"{split}_{m}") is not None)
+    line = f"done: best epoch {metrics['best_epoch']}: {show('val') or 'no validation split'}"
     return line + (f"; {show('test')}" if any(f"test_{m}" in metrics for m in names) else "")

@@ -32,7 +32,8 @@ class FolderDataset(Dataset):
 
     Splits present as folders are used as they are. A ``val`` split that is not on disk is carved
     out of ``train`` (``val_fraction`` of each class, chosen by ``seed``) and those files are left
-    out of ``train``, so tuning never sees the test split.
+    out of ``train``, so tuning never sees the test split. ``val_fraction=0`` trains on every
+    ``train`` file and leaves ``val`` empty (a final model trained for a fixed epoch count).
 
     ``sampling`` chooses the ``num_points`` rows of a file with more: ``first`` (the first rows, every
     time) or ``random`` (a new random subset each time a ``train`` item is read, drawn from torch's
@@ -64,7 +65,7 @@ class FolderDataset(Dataset):
             items = self._carve(items, val_fraction, seed, take_val=False)
         if not classes:
             raise ValueError(f"no class folders in {self.root}; {LAYOUT}")
-        if not items:
+        if not items and not (split == "val" and val_fraction == 0):  # 0: train on every shape
             raise ValueError(f"no '{split}' files under {self.root}; {LAYOUT}")
         self.classes, self.items = classes, items
         self.num_classes = len(classes)

@@ -33,7 +33,7 @@ def training_curves(log_csv: str | Path, out_png: str | Path) -> Path:
     ax_loss.plot(epochs, [float(r["train_loss"]) for r in rows], label="train loss")
     ax_loss.set_xlabel("epoch")
     ax_loss.legend()
-    for key in [k for k in rows[0] if k.startswith("val_") or k == "train_acc"]:
+    for key in [k for k in rows[0] if (k.startswith("val_") or k == "train_acc") and rows[0][k]]:
         ax_metric.plot(epochs, [float(r[key]) for r in rows], label=key)
     ax_metric.set_xlabel("epoch")
     ax_metric.legend()

@@ -297,18 +297,20 @@ class Trainer:
 
     def _after_epoch(self, val_loader, lr, total, correct, seen, start) -> dict[str, Any]:
         vals = None
-        if self.dist.is_main:  # every rank holds the same weights: validate once
+        if self.dist.is_main and len(self.val_set):  # every rank holds the same weights: validate once
             val = self.task.evaluate(self.model, val_loader, self.val_set, **self._eval_options())
             vals = {f"val_{m}": val[m] for m in self.task.LOG_METRICS}
+        elif self.dist.is_main:  # no validation split (data.val_fraction=0): best.pt is the last epoch
+            vals = {f"val_{m}": None for m in self.task.LOG_METRICS}
         vals = broadcast_from_main(vals, self.dist)
-        if vals[self.key] > self.best[self.key]:
+        if vals[self.key] is None or vals[self.key] > self.best[self.key]:
             self.best = dict(vals, epoch=self.epoch)
             if self.dist.is_main:
                 save_checkpoint(self.out / "best.pt", self.state())
         row = {"epoch": self.epoch, "lr": lr, "train_loss": total / max(seen, 1),
                "train_acc": correct / max(seen, 1), **vals, "seconds": round(time.time() - start, 2)}
         if self.progress:
-            shown = "  ".join(f"{k} {v:.4f}" for k, v in vals.items())
+            shown = "  ".join(f"{k} {v:.4f}" for k, v in vals.items() if v is not None)
             tqdm.write(f"epoch {self.epoch}: loss {row['train_loss']:.4f} train acc {row['train_acc']:.4f} "
                        f"{shown} ({row['seconds']}s)")
         return row
