@@ -76,7 +76,7 @@ class DataSection(_Section):
     train_size: int | None = option(None, "synthetic and simulated sets: clouds or frames in train")
     val_size: int | None = option(None, "synthetic and simulated sets: clouds or frames in val")
     test_size: int | None = option(None, "synthetic and simulated sets: clouds or frames in test")
-    val_fraction: float | None = option(None, "share of each class carved out of train when no val split is on disk (0.1)")
+    val_fraction: float | None = option(None, "share of each class carved out of train when no val split is on disk (0.1); 0: no validation, best.pt is the last epoch")
     sampling: str | None = option(None, "folder: which rows of a file with more points, first or "
                                     "random (first); simulated / kitti: far, random or stratified (far)")
     columns: str | list | None = option(None, "folder: what the columns of headerless files hold: xyz, "
