@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from ..nn import MGE
-from ..nn.dse import DSE, dse_loss
+from ..nn.dse import DISTANCE_TARGETS, DSE, dse_loss
 from ..ops._checks import check_points
 from .pointenet import Decoder
 from .registry import register_model
@@ -43,6 +43,10 @@ SCENE_SIZES: dict[str, dict[str, dict]] = {
 }
 
 MODES = ("mge", "mge_dse", "mge_dse_nod")
+#: Floor ``d_min`` of the distance bins (and mean of the normalised ``d``) with
+#: ``distance_target="learned"`` unless the ``dse`` overrides give one: mean ``d = 1/2``, the focal
+#: loss's ``gamma = 2`` on average, and ``d in [1/4, 1]``, the range of the range-fitted ``d``.
+LEARNED_D_MIN = 0.5
 
 
 class SceneMGE(nn.Module):
@@ -122,7 +126,9 @@ class PointeNetPlugin(nn.Module):
 
     - ``"mge"``: geometric features only; no auxiliary loss;
     - ``"mge_dse"``: DSE with the distance factor, trained with eq. 8 (plus the distance-branch
-      cross-entropy);
+      cross-entropy to the range map, ``distance_target="range"``; or, with
+      ``distance_target="learned"``, eq. 8 alone trains the distance branch through the
+      normalised ``d~ = d_min * d / <d>``, see :func:`~pointenet.nn.dse.dse_loss`);
     - ``"mge_dse_nod"``: DSE without the distance branch, trained with the standard focal loss
       (``alpha=0.25``, ``gamma=2``, PointRCNN's).
 
@@ -134,6 +140,9 @@ class PointeNetPlugin(nn.Module):
         alpha, gamma: focal-loss settings of ``mge_dse_nod``; distance_alpha: optional class
             weight in eq. 8 (None: as written); normalise, distance_weight: see
             :func:`~pointenet.nn.dse.dse_loss`.
+        distance_target: how ``mge_dse`` trains ``d``: ``"range"`` (fitted to the range map,
+            detached in eq. 8) or ``"learned"`` (through eq. 8, normalised to the mean ``d_min``
+            of the distance bins, which then default to :data:`LEARNED_D_MIN`).
 
     ``forward(points [B, N, 3|4])`` returns a dict: ``features [B, N, out_channels]``
     (``concat(f^g, f^s)``; ``f^g`` alone in ``mge`` mode), ``seg_logits [B, N]``,
@@ -145,14 +154,21 @@ class PointeNetPlugin(nn.Module):
     def __init__(self, mode: str = "mge_dse", size: str = "kitti", in_channels: int = 4,
                  mge: dict | None = None, dse: dict | None = None, alpha: float | None = 0.25,
                  gamma: float = 2.0, distance_alpha: float | None = None, normalise: str = "positive",
-                 distance_weight: float = 1.0):
+                 distance_weight: float = 1.0, distance_target: str = "range"):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"unknown plug-in mode {mode!r}; choose one of {MODES}")
+        if distance_target not in DISTANCE_TARGETS:
+            raise ValueError(f"unknown distance_target {distance_target!r}; choose one of {DISTANCE_TARGETS}")
+        if distance_target == "learned" and mode != "mge_dse":
+            raise ValueError(f"distance_target='learned' trains the distance factor: it needs mode 'mge_dse', "
+                             f"got {mode!r}")
         cfg = _size(size)
         cfg["mge"].update(mge or {})
+        if distance_target == "learned":
+            cfg["dse"]["d_min"] = LEARNED_D_MIN
         cfg["dse"].update(dse or {})
-        self.mode, self.size = mode, size
+        self.mode, self.size, self.distance_target = mode, size, distance_target
         self.mge = SceneMGE(in_channels=in_channels, **cfg["mge"])
         self.dse = None
         if mode != "mge":
@@ -161,6 +177,11 @@ class PointeNetPlugin(nn.Module):
         self.out_channels = self.mge.out_channels + (self.dse.out_channels if self.dse is not None else 0)
         self.loss_kwargs = dict(alpha=alpha, gamma=gamma, distance_alpha=distance_alpha, normalise=normalise,
                                 distance_weight=distance_weight)
+        if distance_target == "learned":
+            if self.dse.distance.d_min <= 0:
+                raise ValueError("distance_target='learned' normalises d to the mean d_min: d_min must be "
+                                 f"positive, got {self.dse.distance.d_min}")
+            self.loss_kwargs.update(distance_target="learned", distance_mean=self.dse.distance.d_min)
         self.num_points = self.mge.num_points
 
     def min_points(self) -> int:
@@ -182,6 +203,7 @@ class PointeNetPlugin(nn.Module):
         return dse_loss(out["dse"], fg_labels, use_distance=self.mode == "mge_dse", **self.loss_kwargs)
 
     def loss(self, out: dict, fg_labels: torch.Tensor) -> torch.Tensor:
-        """Scalar auxiliary loss for the mode: eq. 8 + distance cross-entropy (``mge_dse``), focal
-        loss (``mge_dse_nod``) or 0 (``mge``). ``fg_labels [B, N]``: 1 / 0, ``< 0`` ignored."""
+        """Scalar auxiliary loss for the mode: eq. 8 + distance cross-entropy (``mge_dse``; eq. 8
+        with the normalised ``d`` alone with ``distance_target="learned"``), focal loss
+        (``mge_dse_nod``) or 0 (``mge``). ``fg_labels [B, N]``: 1 / 0, ``< 0`` ignored."""
         return self.loss_terms(out, fg_labels)["loss"]

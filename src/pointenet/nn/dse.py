@@ -8,10 +8,18 @@ DSE runs on the per-point geometric features ``f^g`` of a scene-level MGE:
 - a *distance branch* of two fully connected layers and a softmax maps ``(|x|, |y|)`` of each
   point to a distance factor ``d in [0, 1]``: the softmax is over ``bins`` distance bins whose
   values run from ``d_min`` (at the sensor) to 1 (at ``max_range`` and beyond), and ``d`` is the
-  expectation of the bin value under it. The branch is trained by cross-entropy against the
-  point's own planar range (a two-hot target whose expectation is exactly that range's value),
-  never through eq. 8: eq. 8 decreases monotonically as ``d`` shrinks, so a ``d`` trained through
-  it collapses to 0 (``docs/paper-notes.md``, section "Scene level", has the derivation and the other choices).
+  expectation of the bin value under it. Two ways to train it (``distance_target`` of
+  :func:`dse_loss`):
+
+  - ``"range"`` (default): cross-entropy against the point's own planar range (a two-hot target
+    whose expectation is exactly that range's value), with ``d`` detached in eq. 8. Eq. 8
+    decreases monotonically as ``d`` shrinks, so a raw ``d`` trained through it collapses to its
+    floor;
+  - ``"learned"``: no range target; eq. 8 itself shapes ``d`` through its gradient, with ``d``
+    rescaled to a fixed mean over the batch's points (:func:`normalised_distance`), which removes
+    the collapse direction.
+
+  ``docs/paper-notes.md``, section "Scene level", has the derivations and the other choices.
 
 Losses, computed from logits in log space (finite values and gradients for any logit, for
 ``p_t -> 0`` and ``p_t -> 1``, and for ``d -> 0``):
@@ -37,6 +45,8 @@ from .layers import LinearBN
 
 REDUCTIONS = ("none", "mean", "sum")
 NORMALISATIONS = ("positive", "mean")
+#: How :func:`dse_loss` trains the distance branch: fitted to the range map, or shaped by eq. 8.
+DISTANCE_TARGETS = ("range", "learned")
 
 #: Smallest distance factor used inside eq. 8 (``1/d`` at most ``1e6``).
 D_EPS = 1e-6
@@ -93,8 +103,8 @@ def distance_focal_loss(logits: torch.Tensor, targets: torch.Tensor, d: torch.Te
         logits: ``[...]`` float foreground logits.
         targets: ``[...]`` 0 / 1 labels (any dtype), the shape of ``logits``.
         d: distance factor in ``[0, 1]``, broadcastable to ``logits`` (a tensor or a float).
-            Pass it detached unless you mean to train ``d`` through this loss (which drives it
-            to 0).
+            Pass it detached unless you mean to train ``d`` through this loss: that drives a
+            raw ``d`` to 0, a normalised one (:func:`normalised_distance`) does not.
         alpha: optional class weight ``alpha`` for foreground, ``1 - alpha`` for background;
             ``None`` (default) is eq. 8 as written.
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
@@ -134,7 +144,8 @@ class DistanceFactor(nn.Module):
     the two ground-plane coordinates: ``(0, 1)`` (x, y) in the LiDAR frame, ``(0, 2)`` (x, z) for
     points in KITTI's rectified camera frame (PointRCNN's convention).
 
-    The training target (:meth:`target`) is the value of the point's planar range
+    The training target with ``distance_target="range"`` (:func:`dse_loss`; :meth:`target`) is the
+    value of the point's planar range
     ``r = sqrt(x^2 + y^2)``: ``tau = d_min + (1 - d_min) min(r / max_range, 1)``, as a two-hot
     distribution over the two bins around ``tau`` whose expectation is ``tau``; :meth:`loss` is the
     cross-entropy to it.
@@ -260,18 +271,64 @@ class DSE(nn.Module):
         return out
 
 
+def normalised_distance(d: torch.Tensor, mean: float, valid: torch.Tensor | None = None,
+                        eps: float = D_EPS) -> torch.Tensor:
+    """The distance factor rescaled to a fixed mean: ``d~_i = mean * d_i / <d>``.
+
+    ``<d>`` is the mean of ``d`` over the points where ``valid`` holds (all points when ``valid``
+    is None or holds nowhere), **not** detached, so ``d~`` is invariant to a common scale of ``d``
+    (homogeneous of degree 0) and ``<d~>`` over the valid points is exactly ``mean``. With
+    ``d in [d_min, 1]`` and ``mean <= d_min``, ``d~ in [mean * d_min, 1]``.
+
+    Why it keeps a ``d`` trained through eq. 8 from collapsing: for any loss ``L(d~)``, by the
+    chain rule with ``g_i = dL/dd~_i``,
+
+        dL/dd_k = (mean / <d>) (g_k - gbar),   gbar = sum_i g_i d_i / sum_i d_i,
+
+    so ``sum_k d_k dL/dd_k = 0``: no gradient along ``d -> c d`` (the collapse direction, which
+    for eq. 8 is always downhill, ``dL/dd > 0``). What is left moves ``d`` between points, down
+    where a point's marginal loss ``g_k`` is above the ``d``-weighted mean ``gbar``, up below it.
+
+    Shapes: ``d [...]``, ``valid [...]`` (bool) -> ``[...]``.
+    """
+    if mean <= 0:
+        raise ValueError(f"the mean of the normalised distance factor must be positive, got {mean}")
+    if valid is not None and valid.any():
+        w = valid.to(d.dtype)
+        avg = (d * w).sum() / w.sum()
+    else:
+        avg = d.mean()
+    return mean * d / avg.clamp_min(eps)
+
+
 def dse_loss(out: DSEOutput, labels: torch.Tensor, use_distance: bool = True, alpha: float | None = 0.25,
              gamma: float = 2.0, distance_alpha: float | None = None, normalise: str = "positive",
-             distance_weight: float = 1.0) -> dict[str, torch.Tensor]:
+             distance_weight: float = 1.0, distance_target: str = "range",
+             distance_mean: float | None = None) -> dict[str, torch.Tensor]:
     """Training loss of a :class:`DSE` output against per-point foreground labels.
 
-    Segmentation term: eq. 8 with the (detached) distance factor when ``use_distance`` (class
-    weight ``distance_alpha``, none by default), else the standard focal loss (``alpha``,
-    ``gamma``). Points labelled ``< 0`` are ignored (e.g. PointRCNN's margin around each box).
+    Segmentation term: eq. 8 with the distance factor when ``use_distance`` (class weight
+    ``distance_alpha``, none by default), else the standard focal loss (``alpha``, ``gamma``).
+    Points labelled ``< 0`` are ignored (e.g. PointRCNN's margin around each box).
     ``normalise="positive"`` divides the summed loss by the number of foreground points (at least
-    1; PointRCNN), ``"mean"`` by the number of labelled points. Distance term (with
-    ``use_distance``): ``distance_weight`` times the cross-entropy of the distance bins to their
-    range target (mean over all points).
+    1; PointRCNN), ``"mean"`` by the number of labelled points.
+
+    How the distance factor enters (with ``use_distance``), ``distance_target``:
+
+    - ``"range"``: eq. 8 with ``d`` detached; distance term ``distance_weight`` times the
+      cross-entropy of the distance bins to their range target (mean over all points);
+    - ``"learned"``: eq. 8 with ``d~ = distance_mean * d / <d>`` (:func:`normalised_distance`,
+      ``<d>`` over the labelled points), **not** detached, so eq. 8's gradient alone trains the
+      distance branch; no distance term (``distance_loss`` is 0). Per point, with
+      ``a = -log p_t``, ``b = -log(1 - p_t)``, eq. 8 is ``L(d) = a d exp(-b / d)``:
+
+          dL/dd = a exp(-b/d) (1 + b/d) > 0,   d2L/dd2 = a b^2 exp(-b/d) / d^3 > 0,
+
+      so a raw ``d`` only shrinks (to its floor); the normalisation removes that direction
+      (``sum_k d_k dL/dd_k = 0``). Under the fixed mean the loss is strictly convex in ``d~`` and
+      its minimum has ``dL_i/dd~_i`` equal for all points; since ``dL/dd -> 0`` as ``d -> 0``, no
+      point's ``d~`` goes to 0 there, and easy points (small ``a``) get the larger ``d~``.
+      ``distance_mean`` is required; ``distance_mean <= d_min`` keeps ``d~ <= 1``.
 
     Shapes: labels ``[B, N]`` (int, bool or float) -> dict of scalars ``loss`` (the total),
     ``seg_loss``, ``distance_loss``.
@@ -281,6 +338,8 @@ def dse_loss(out: DSEOutput, labels: torch.Tensor, use_distance: bool = True, al
         raise ValueError(f"labels {list(labels.shape)} must be [B, N] like the logits {list(logits.shape)}")
     if normalise not in NORMALISATIONS:
         raise ValueError(f"unknown normalisation {normalise!r}; choose one of {NORMALISATIONS}")
+    if distance_target not in DISTANCE_TARGETS:
+        raise ValueError(f"unknown distance_target {distance_target!r}; choose one of {DISTANCE_TARGETS}")
     labels = labels.to(logits.dtype)
     valid = labels >= 0
     target = labels.clamp(min=0)
@@ -288,9 +347,17 @@ def dse_loss(out: DSEOutput, labels: torch.Tensor, use_distance: bool = True, al
         if out.distance_factor is None:
             raise ValueError("this DSE has no distance branch: build it with distance=True "
                              "or train with use_distance=False")
-        per_point = distance_focal_loss(logits, target, out.distance_factor.detach(), distance_alpha,
-                                        reduction="none")
-        dist = distance_weight * DistanceFactor.loss(out.distance_logits, out.distance_target)
+        if distance_target == "learned":
+            if distance_mean is None:
+                raise ValueError("distance_target='learned' needs distance_mean, the mean of the "
+                                 "normalised distance factor (e.g. the branch's d_min)")
+            d = normalised_distance(out.distance_factor, distance_mean, valid)
+            per_point = distance_focal_loss(logits, target, d, distance_alpha, reduction="none")
+            dist = logits.new_zeros(())
+        else:
+            per_point = distance_focal_loss(logits, target, out.distance_factor.detach(), distance_alpha,
+                                            reduction="none")
+            dist = distance_weight * DistanceFactor.loss(out.distance_logits, out.distance_target)
     else:
         per_point = focal_loss(logits, target, gamma, alpha, reduction="none")
         dist = logits.new_zeros(())
