@@ -319,7 +319,7 @@ def test_the_registry_carries_each_models_task(monkeypatch):
     from pointenet.tasks import TASK_OF_MODEL, classification, task_for
 
     assert TASK_OF_MODEL == {"pointenet-cls": "classification", "point-nn": "classification",
-                             "pointenet-partseg": "partseg", "pointrcnn": "detection"}
+                             "pointenet-partseg": "partseg", "pointrcnn": "detection", "point-ssd": "detection"}
     monkeypatch.setattr(registry, "_MODELS", dict(registry._MODELS))
     monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
 

@@ -1,4 +1,6 @@
-"""PointRCNN-style two-stage point-based 3D detector, pure PyTorch, with PointeNet as a plug-in.
+"""Point-based 3D detectors, pure PyTorch, with PointeNet as a plug-in: PointRCNN-style two-stage
+(:class:`PointRCNN`, model ``pointrcnn``) and 3DSSD-style single-stage (:class:`PointSSD`, model
+``point-ssd``, :mod:`~pointenet.models.detector.single_stage`).
 
 Shi et al., "PointRCNN: 3D Object Proposal Generation and Detection from Point Cloud" (CVPR 2019),
 as the PointeNet paper uses it (§4, Tab. 4 and 7), rebuilt from our ops:
@@ -39,17 +41,23 @@ Files by role: ``backbone.py`` (PointNet++ MSG backbone; its grouping op is
 :mod:`pointenet.ops.grouping`), ``coders.py`` (the box codes and the bin-based loss),
 ``targets.py`` (stage-1 point labels, stage-2 RoI sampling), ``canonical.py`` (RoI frames),
 ``heads.py`` (RoI pooling and the refinement network), ``losses.py`` (both stages' losses),
-``detector.py`` (:class:`PointRCNN`, which ties them together).
+``detector.py`` (:class:`PointRCNN`, which ties them together, on :class:`PointDetector`, the
+backbone, plug-in features and labels both detectors share), ``single_stage.py``
+(:class:`PointSSD`: one per-point head on the same features, a residual box code whose centre
+offset is the vote, centre-ness-aware class scores, rotated NMS per class).
 """
 
 from .backbone import KITTI_BACKBONE, PointNet2Backbone, Propagation, SetAbstraction
 from .canonical import boxes_from_canonical, boxes_to_canonical, canonical_transform
 from .coders import BinBasedCoder, ResidualCoder
-from .detector import BOX_CODERS, CLASSES, MEAN_SIZES, PLUGINS, RCNN_DEFAULTS, RPN_DEFAULTS, PointRCNN
+from .detector import (BOX_CODERS, CLASSES, MEAN_SIZES, PLUGINS, RCNN_DEFAULTS, RPN_DEFAULTS, PointDetector,
+                       PointRCNN, point_boxes)
 from .heads import RefineNet, sample_roi_points
+from .single_stage import SSD_DEFAULTS, PointSSD, centreness, nms_per_class, soft_focal_loss
 from .targets import point_targets
 
 __all__ = ["PointRCNN", "CLASSES", "MEAN_SIZES", "PLUGINS", "BOX_CODERS", "KITTI_BACKBONE", "RPN_DEFAULTS",
            "RCNN_DEFAULTS", "PointNet2Backbone", "SetAbstraction", "Propagation", "RefineNet", "BinBasedCoder",
            "ResidualCoder", "canonical_transform", "boxes_to_canonical", "boxes_from_canonical", "point_targets",
-           "sample_roi_points"]
+           "sample_roi_points", "PointSSD", "SSD_DEFAULTS", "PointDetector", "point_boxes", "centreness",
+           "nms_per_class", "soft_focal_loss"]

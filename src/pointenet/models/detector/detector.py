@@ -1,5 +1,7 @@
 """The PointRCNN-style detector: backbone and plug-in features, stage-1 proposals, stage-2
-refinement, joint losses (see :mod:`pointenet.models.detector`)."""
+refinement, joint losses (see :mod:`pointenet.models.detector`); and :class:`PointDetector`, the
+parts every point-based detector here shares (also the base of
+:class:`~pointenet.models.detector.single_stage.PointSSD`)."""
 
 from __future__ import annotations
 
@@ -47,8 +49,145 @@ def _merged(defaults: dict, given: dict | None, what: str) -> dict:
     return cfg
 
 
+def _check_plugin(plugin: str) -> None:
+    if plugin not in PLUGINS:
+        raise ValueError(f"unknown plugin {plugin!r}; choose one of {PLUGINS}")
+
+
+def point_boxes(coder: BinBasedCoder | ResidualCoder, xyz: torch.Tensor, reg: torch.Tensor,
+                mean_size: torch.Tensor) -> torch.Tensor:
+    """Boxes ``[N, 7]`` of points ``xyz [N, 3]`` from their codes ``reg [N, code]`` and the mean
+    sizes ``mean_size [N, 3]`` of their classes; a :class:`ResidualCoder` decodes against a
+    mean-size, yaw-0 box on the point (log sizes clamped to [-5, 5]); sizes floored at 0.1 m."""
+    if isinstance(coder, ResidualCoder):
+        code = torch.cat([reg[:, :3], reg[:, 3:6].clamp(-5.0, 5.0), reg[:, 6:]], 1)   # exp stays finite
+        boxes = coder.decode(code, coder.anchors_from_points(xyz, mean_size))
+    else:
+        boxes = coder.decode(xyz, reg, mean_size)
+    return torch.cat([boxes[:, :3], boxes[:, 3:6].clamp_min(0.1), boxes[:, 6:]], 1)
+
+
+class PointDetector(nn.Module):
+    """What the point-based detectors share: the classes and their mean sizes, the PointNet++
+    backbone and the optional PointeNet plug-in with their row-aligned per-point features, the
+    per-point training labels, the plug-in's DSE loss, the train / eval dispatch of ``forward``
+    and the synthetic :meth:`example_inputs`.
+
+    A subclass calls ``super().__init__(...)``, then :meth:`_build_features`, then builds its
+    heads on :attr:`feature_dim` channels, and defines ``_train_forward(points, gt_boxes,
+    gt_labels) -> dict`` and ``_detect(points) -> list[dict]``.
+
+    Args:
+        classes, mean_sizes, in_channels, num_points, plugin: as :class:`PointRCNN`.
+    """
+
+    def __init__(self, classes=CLASSES, mean_sizes: dict | None = None, in_channels: int = 4,
+                 num_points: int = 16384, plugin: str = "none"):
+        super().__init__()
+        _check_plugin(plugin)
+        self.classes, self.in_channels, self.num_points = list(classes), int(in_channels), int(num_points)
+        sizes = dict(MEAN_SIZES, **(mean_sizes or {}))
+        missing = [c for c in self.classes if c not in sizes]
+        if missing:
+            raise ValueError(f"no mean size for class(es) {missing}; give mean_sizes")
+        self.register_buffer("mean_sizes", torch.tensor([sizes[c] for c in self.classes], dtype=torch.float32))
+
+    def _build_features(self, backbone: dict | None, plugin: str, plugin_size: str, plugin_args: dict | None,
+                        plugin_weight: float) -> None:
+        """The backbone and, unless ``plugin`` is ``none``, the plug-in on the same points."""
+        self.backbone = PointNet2Backbone(self.in_channels, **_merged(KITTI_BACKBONE, backbone, "backbone"))
+        self.plugin_name, self.plugin_weight = plugin, float(plugin_weight)
+        self.plugin = None
+        if plugin != "none":
+            self.plugin = PointeNetPlugin(plugin, size=plugin_size, in_channels=self.in_channels,
+                                          **(plugin_args or {}))
+
+    @property
+    def feature_dim(self) -> int:
+        """Channels of the per-point features the heads see (backbone + plug-in)."""
+        return self.backbone.out_dim + (self.plugin.out_channels if self.plugin is not None else 0)
+
+    def min_points(self) -> int:
+        n = self.backbone.min_points
+        return max(n, self.plugin.min_points()) if self.plugin is not None else n
+
+    def point_features(self, points: torch.Tensor):
+        """``points [B, N, 3+]`` -> ``(features [B, N, C_b + C_p], plug-in output dict or None)``;
+        row ``i`` of the features belongs to point ``i``."""
+        if points.dim() != 3 or points.shape[-1] < self.in_channels:
+            raise ValueError(f"points must be [B, N, {self.in_channels}], got {list(points.shape)}")
+        if not torch.isfinite(points).all():
+            raise ValueError("points hold NaN or infinite values")
+        if points.shape[1] < self.min_points():
+            raise ValueError(f"too few points: this detector needs at least {self.min_points()} per frame, "
+                             f"got {points.shape[1]}")
+        points = points[..., :self.in_channels]
+        feat = self.backbone(points)
+        if self.plugin is None:
+            return feat, None
+        out = self.plugin(points)
+        return torch.cat([feat, out["features"]], -1), out
+
+    def point_labels(self, points: torch.Tensor, gt_boxes, gt_labels, margin: float):
+        """Ground truth on the points' device and per-point labels of a batch: ``points [B, N, 3+]``,
+        ``gt_boxes`` / ``gt_labels`` one ``[M_b, 7]`` / ``[M_b]`` per frame -> ``(gt_boxes,
+        gt_labels, fg, cls, box_index)``, the last three ``[B, N]`` (:func:`~.targets.point_targets`
+        with ``margin``)."""
+        dev = points.device
+        gt_boxes = [g.to(dev, points.dtype).reshape(-1, 7) for g in gt_boxes]
+        gt_labels = [g.to(dev).long().reshape(-1) for g in gt_labels]
+        tg = [point_targets(points[b, :, :3], gt_boxes[b], gt_labels[b], margin) for b in range(len(points))]
+        fg, pcls, pbox = (torch.stack(t) for t in zip(*tg))
+        return gt_boxes, gt_labels, fg, pcls, pbox
+
+    def plugin_loss(self, plug: dict | None, fg: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """The plug-in's DSE loss on the point labels ``fg [B, N]`` times ``plugin_weight`` (a zero
+        like ``like`` without a plug-in)."""
+        return self.plugin.loss(plug, fg) * self.plugin_weight if self.plugin is not None else like.new_zeros(())
+
+    @staticmethod
+    def dse_scores(plug: dict | None) -> torch.Tensor | None:
+        """The plug-in's DSE foreground probability ``[B, N]``, or None (no plug-in, or no DSE)."""
+        return plug["dse"].prob if plug is not None and plug.get("dse") is not None else None
+
+    @staticmethod
+    @torch.no_grad()
+    def seg_stats(scores: torch.Tensor, fg: torch.Tensor) -> dict:
+        """``seg_correct`` / ``seg_count``: points (not ignored) whose ``scores [B, N] > 0.5`` agrees
+        with ``fg [B, N]``, and the points not ignored."""
+        pred = (scores > 0.5).long()
+        valid = fg >= 0
+        return {"seg_correct": int(((pred == fg) & valid).sum()), "seg_count": int(valid.sum())}
+
+    def forward(self, points: torch.Tensor, gt_boxes=None, gt_labels=None):
+        if self.training:
+            if gt_boxes is None or gt_labels is None:
+                raise ValueError(f"{type(self).__name__} in training mode needs gt_boxes and gt_labels "
+                                 f"(one tensor per frame)")
+            return self._train_forward(points, list(gt_boxes), list(gt_labels))
+        return self._detect(points)
+
+    def example_inputs(self, batch: int, training: bool = False):
+        """A synthetic frame per batch element (ground, one car of points) for shape/FLOP reports:
+        ``(points [B, num_points, in_channels],)`` plus, with ``training``, one box and label per frame."""
+        g = torch.Generator().manual_seed(0)
+        n = self.num_points
+        pts = torch.rand(batch, n, self.in_channels, generator=g)
+        pts[..., :3] = pts[..., :3] * torch.tensor([60.0, 40.0, 0.2]) + torch.tensor([0.0, -20.0, -1.8])
+        car = torch.tensor([12.0, 2.0, -0.95, 3.9, 1.6, 1.56, 0.3])
+        m = n // 8
+        local = (torch.rand(batch, m, 3, generator=g) - 0.5) * car[3:6] * 0.95
+        c, s = math.cos(0.3), math.sin(0.3)
+        pts[:, :m, 0] = car[0] + c * local[..., 0] - s * local[..., 1]
+        pts[:, :m, 1] = car[1] + s * local[..., 0] + c * local[..., 1]
+        pts[:, :m, 2] = car[2] + local[..., 2]
+        if not training:
+            return (pts,)
+        return pts, [car[None].clone() for _ in range(batch)], [torch.zeros(1, dtype=torch.long)] * batch
+
+
 @register_model("pointrcnn", task="detection")
-class PointRCNN(nn.Module):
+class PointRCNN(PointDetector):
     """PointRCNN-style detector (see :mod:`pointenet.models.detector`).
 
     Args:
@@ -74,23 +213,12 @@ class PointRCNN(nn.Module):
                  plugin_size: str = "kitti", plugin_args: dict | None = None, plugin_weight: float = 1.0,
                  rpn: dict | None = None, rcnn: dict | None = None, box_coder: str = "bin",
                  head_norm: str = "bn"):
-        super().__init__()
-        if plugin not in PLUGINS:
-            raise ValueError(f"unknown plugin {plugin!r}; choose one of {PLUGINS}")
+        _check_plugin(plugin)
         if box_coder not in BOX_CODERS:
             raise ValueError(f"unknown box_coder {box_coder!r}; choose one of {BOX_CODERS}")
-        self.classes, self.in_channels, self.num_points = list(classes), int(in_channels), int(num_points)
-        sizes = dict(MEAN_SIZES, **(mean_sizes or {}))
-        missing = [c for c in self.classes if c not in sizes]
-        if missing:
-            raise ValueError(f"no mean size for class(es) {missing}; give mean_sizes")
-        self.register_buffer("mean_sizes", torch.tensor([sizes[c] for c in self.classes], dtype=torch.float32))
+        super().__init__(classes, mean_sizes, in_channels, num_points, plugin)
         self.rpn_cfg, self.rcnn_cfg = _merged(RPN_DEFAULTS, rpn, "rpn"), _merged(RCNN_DEFAULTS, rcnn, "rcnn")
-        self.backbone = PointNet2Backbone(in_channels, **_merged(KITTI_BACKBONE, backbone, "backbone"))
-        self.plugin_name, self.plugin_weight = plugin, float(plugin_weight)
-        self.plugin = None
-        if plugin != "none":
-            self.plugin = PointeNetPlugin(plugin, size=plugin_size, in_channels=in_channels, **(plugin_args or {}))
+        self._build_features(backbone, plugin, plugin_size, plugin_args, plugin_weight)
         feat = self.feature_dim
         r = self.rpn_cfg
         self.box_coder = box_coder
@@ -103,33 +231,6 @@ class PointRCNN(nn.Module):
         c = self.rcnn_cfg
         self.refine = RefineNet(feat, c["local_dim"], c["merge_dim"], c["mlps"], c["head_dims"], norm=head_norm)
 
-    @property
-    def feature_dim(self) -> int:
-        """Channels of the per-point features both stages see (backbone + plug-in)."""
-        return self.backbone.out_dim + (self.plugin.out_channels if self.plugin is not None else 0)
-
-    def min_points(self) -> int:
-        n = self.backbone.min_points
-        return max(n, self.plugin.min_points()) if self.plugin is not None else n
-
-    # --------------------------------------------------------------------------------- shared
-    def point_features(self, points: torch.Tensor):
-        """``points [B, N, 3+]`` -> ``(features [B, N, C_b + C_p], plug-in output dict or None)``;
-        row ``i`` of the features belongs to point ``i``."""
-        if points.dim() != 3 or points.shape[-1] < self.in_channels:
-            raise ValueError(f"points must be [B, N, {self.in_channels}], got {list(points.shape)}")
-        if not torch.isfinite(points).all():
-            raise ValueError("points hold NaN or infinite values")
-        if points.shape[1] < self.min_points():
-            raise ValueError(f"too few points: this detector needs at least {self.min_points()} per frame, "
-                             f"got {points.shape[1]}")
-        points = points[..., :self.in_channels]
-        feat = self.backbone(points)
-        if self.plugin is None:
-            return feat, None
-        out = self.plugin(points)
-        return torch.cat([feat, out["features"]], -1), out
-
     def _stage1(self, points: torch.Tensor):
         feat, plug = self.point_features(points)
         return feat, plug, self.cls_head(feat), self.reg_head(feat)
@@ -137,12 +238,7 @@ class PointRCNN(nn.Module):
     def _decode(self, xyz: torch.Tensor, reg: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         """Stage-1 boxes ``[N, 7]`` of points ``xyz [N, 3]`` from their codes ``reg [N, code]`` and
         classes ``labels [N]`` (which pick the mean size)."""
-        if isinstance(self.coder, ResidualCoder):
-            code = torch.cat([reg[:, :3], reg[:, 3:6].clamp(-5.0, 5.0), reg[:, 6:]], 1)   # exp stays finite
-            boxes = self.coder.decode(code, self.coder.anchors_from_points(xyz, self.mean_sizes[labels]))
-        else:
-            boxes = self.coder.decode(xyz, reg, self.mean_sizes[labels])
-        return torch.cat([boxes[:, :3], boxes[:, 3:6].clamp_min(0.1), boxes[:, 6:]], 1)
+        return point_boxes(self.coder, xyz, reg, self.mean_sizes[labels])
 
     @torch.no_grad()
     def proposals(self, xyz: torch.Tensor, cls: torch.Tensor, reg: torch.Tensor):
@@ -162,32 +258,16 @@ class PointRCNN(nn.Module):
         score), ``rois [R, 7]`` -> ``(pooled [R, S, 6 + C] in canonical coordinates, empty [R])``."""
         return pool_roi_points(points[:, :self.in_channels], feat, seg, rois, self.rcnn_cfg, generator)
 
-    # -------------------------------------------------------------------------------- forward
-    def forward(self, points: torch.Tensor, gt_boxes=None, gt_labels=None):
-        if self.training:
-            if gt_boxes is None or gt_labels is None:
-                raise ValueError("PointRCNN in training mode needs gt_boxes and gt_labels (one tensor per frame)")
-            return self._train_forward(points, list(gt_boxes), list(gt_labels))
-        return self._detect(points)
-
+    # ------------------------------------------------------------------------------- training
     def _train_forward(self, points, gt_boxes, gt_labels) -> dict:
         feat, plug, cls, reg = self._stage1(points)
-        dev = points.device
-        gt_boxes = [g.to(dev, points.dtype).reshape(-1, 7) for g in gt_boxes]
-        gt_labels = [g.to(dev).long().reshape(-1) for g in gt_labels]
-        tg = [point_targets(points[b, :, :3], gt_boxes[b], gt_labels[b], self.rpn_cfg["gt_margin"])
-              for b in range(len(points))]
-        fg, pcls, pbox = (torch.stack(t) for t in zip(*tg))
+        margin = self.rpn_cfg["gt_margin"]
+        gt_boxes, gt_labels, fg, pcls, pbox = self.point_labels(points, gt_boxes, gt_labels, margin)
         out = rpn_loss(self.coder, self.mean_sizes, self.rpn_cfg, points, cls, reg, fg, pcls, pbox, gt_boxes)
-        out["plugin"] = (self.plugin.loss(plug, fg) * self.plugin_weight if self.plugin is not None
-                         else feat.new_zeros(()))
+        out["plugin"] = self.plugin_loss(plug, fg, feat)
         out.update(self._rcnn_loss(points, feat.detach(), cls, reg, gt_boxes, gt_labels))
         out["loss"] = out["rpn_cls"] + out["rpn_reg"] + out["rcnn_cls"] + out["rcnn_reg"] + out["plugin"]
-        with torch.no_grad():
-            pred = (cls.sigmoid().max(-1).values > 0.5).long()
-            valid = fg >= 0
-            out["seg_correct"] = int(((pred == fg) & valid).sum())
-            out["seg_count"] = int(valid.sum())
+        out.update(self.seg_stats(cls.detach().sigmoid().max(-1).values, fg))
         return out
 
     # ---------------------------------------------------------------------- stage 2, training
@@ -222,7 +302,7 @@ class PointRCNN(nn.Module):
             frames.append((rois, labels, empty))
             pooled_all.append(pooled)
         rcls, rreg = self.refine(torch.cat(pooled_all))
-        dse = plug["dse"].prob if plug is not None and plug.get("dse") is not None else None
+        dse = self.dse_scores(plug)
         out, start = [], 0
         for b, (rois, labels, empty) in enumerate(frames):
             sl = slice(start, start + len(rois))
@@ -242,22 +322,3 @@ class PointRCNN(nn.Module):
         keep = torch.nonzero(scores >= c["score_thresh"]).squeeze(1)
         keep = keep[nms_rotated(boxes[keep], scores[keep], c["nms_thresh"], max_out=int(c["max_detections"]))]
         return {"boxes": boxes[keep], "scores": scores[keep], "labels": labels[keep]}
-
-    # ------------------------------------------------------------------- for `pointenet info`
-    def example_inputs(self, batch: int, training: bool = False):
-        """A synthetic frame per batch element (ground, one car of points) for shape/FLOP reports:
-        ``(points [B, num_points, in_channels],)`` plus, with ``training``, one box and label per frame."""
-        g = torch.Generator().manual_seed(0)
-        n = self.num_points
-        pts = torch.rand(batch, n, self.in_channels, generator=g)
-        pts[..., :3] = pts[..., :3] * torch.tensor([60.0, 40.0, 0.2]) + torch.tensor([0.0, -20.0, -1.8])
-        car = torch.tensor([12.0, 2.0, -0.95, 3.9, 1.6, 1.56, 0.3])
-        m = n // 8
-        local = (torch.rand(batch, m, 3, generator=g) - 0.5) * car[3:6] * 0.95
-        c, s = math.cos(0.3), math.sin(0.3)
-        pts[:, :m, 0] = car[0] + c * local[..., 0] - s * local[..., 1]
-        pts[:, :m, 1] = car[1] + s * local[..., 0] + c * local[..., 1]
-        pts[:, :m, 2] = car[2] + local[..., 2]
-        if not training:
-            return (pts,)
-        return pts, [car[None].clone() for _ in range(batch)], [torch.zeros(1, dtype=torch.long)] * batch

@@ -1,0 +1,53 @@
+# Single-stage host of the plug-in on the simulator, row 2: the slim PointSSD detector + MGE
+# features.
+# The four det-sim-ssd*.yaml presets are identical except `model.plugin`; their backbone, plug-in
+# size, data and train sections are those of the det-sim*.yaml (PointRCNN) presets, only the
+# detector head differs (model point-ssd: one per-point head, centre-ness-aware scores, rotated NMS
+# per class; pointenet.models.detector.single_stage).
+model:
+  name: point-ssd
+  classes: [Car, Pedestrian, Cyclist]
+  in_channels: 4
+  num_points: 4096
+  plugin: mge
+  plugin_size: slim
+  plugin_weight: 1.0
+  backbone:
+    npoints: [1024, 256, 64, 16]
+    radii: [[0.2, 1.0], [1.0, 2.0], [2.0, 4.0], [4.0, 8.0]]
+    nsamples: [[16, 32], [16, 32], [16, 32], [16, 32]]
+    mlps:
+      - [[16, 16, 32], [16, 16, 32]]
+      - [[32, 32, 64], [32, 32, 64]]
+      - [[64, 64, 128], [64, 64, 128]]
+      - [[128, 128, 256], [128, 128, 256]]
+    fp_mlps: [[64, 64], [64, 64], [128, 128], [128, 128]]
+  head:
+    head_dims: [64, 64]  # hidden widths of the class and box heads
+    beta: 0.111          # smooth-L1 beta of the residual box code
+    corner_weight: 1.0
+    pre_nms: 1024        # best scoring points decoded at inference
+    score_thresh: 0.05
+    nms_thresh: 0.1      # BEV IoU of the per-class rotated NMS
+    max_detections: 50
+data:
+  spec: simulated
+  num_points: 4096
+  train_size: 240
+  val_size: 40
+  test_size: 100
+  frame_seed: 0
+  sampling: far        # points kept per frame: far (PointRCNN), random or stratified
+  cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
+train:
+  epochs: 3
+  batch_size: 2
+  optimizer: adamw
+  lr: 0.003
+  min_lr: 0.0001
+  weight_decay: 0.01
+  scheduler: cosine
+  augment: [flip, rotate, scale]
+  rotate_range: 0.785
+  scale_range: [0.95, 1.05]
+  seed: 0

@@ -1,0 +1,242 @@
+"""PointSSD: a single-stage point-based 3D detector (3DSSD / IA-SSD family) on the PointRCNN
+backbone, a second host of the PointeNet plug-in.
+
+Yang et al., "3DSSD: Point-based 3D Single Stage Object Detector" (CVPR 2020) and Zhang et al.,
+"Not All Points Are Equal: Learning Highly Efficient Point-based Detectors for 3D LiDAR Point
+Clouds" (IA-SSD, CVPR 2022), reduced to one dense head on the features PointRCNN's stage 1 sees:
+
+1. **Features**: the :class:`~.backbone.PointNet2Backbone` features of every input point,
+   concatenated row by row with the plug-in's (``plugin: mge | mge_dse | mge_dse_nod``), exactly as
+   :class:`~.detector.PointRCNN` builds them (the shared :class:`~.detector.PointDetector`).
+2. **Head**, per point: class logits ``[N, K]`` (one sigmoid per class) and a residual box code
+   ``[N, 8]`` (:class:`~.coders.ResidualCoder` with a sin / cos heading) against a box of the
+   class's mean size and yaw 0 on the point: its first three entries are the **vote**, the offset
+   from the point to the object centre (over the mean size's BEV diagonal, and height), then the
+   log sizes over the mean size and ``(cos yaw - 1, sin yaw)``. The voted centre of a point is
+   its decoded box centre.
+3. **Centre-ness-aware confidence** (3DSSD): the classification target of a foreground point is
+   *set to* the centre-ness of its voted centre in its ground-truth box (:func:`centreness`, 0 when
+   the vote leaves the box), 0 for background; the class score therefore ranks points by how
+   close to the centre they vote, and is the box's confidence. Trained with the soft-target
+   sigmoid focal loss (:func:`soft_focal_loss`, the focal loss where targets are 0 / 1).
+4. **Inference**: the ``pre_nms`` best scoring points (score at least ``score_thresh``), their
+   decoded boxes, rotated BEV NMS per class (:func:`nms_per_class`), at most ``max_detections``.
+
+Training labels are PointRCNN's stage-1 ones (:func:`~.targets.point_targets`: inside a box of a
+detected class, foreground; in its ``gt_margin`` or in a box labelled -1, ignored). Losses:
+``ssd_cls`` (focal, over the points not ignored, normalised by the foreground count),
+``ssd_reg`` (smooth-L1, ``beta``, summed over the code, mean over foreground points, times
+``reg_weight``), ``ssd_corner`` (smooth-L1 of the eight corner distances between decoded and
+true boxes, times ``corner_weight``), ``plugin`` (the plug-in's DSE loss on the foreground labels,
+times ``plugin_weight``, as in PointRCNN); ``loss`` is their sum.
+
+Not here: 3DSSD's candidate sampling (F-FPS) and vote-centred grouping layer, IA-SSD's
+instance-aware down-sampling; every input point is a candidate, and its own features predict its
+box.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from ...ops.boxes import box_corners, nms_rotated
+from ..registry import register_model
+from .blocks import mlp_head
+from .canonical import canonical_transform
+from .coders import ResidualCoder
+from .detector import CLASSES, PointDetector, _merged, point_boxes
+from .targets import flat_box_index
+
+#: Options of the head (``head:``): hidden widths, labels, losses, inference.
+SSD_DEFAULTS = dict(head_dims=(128, 128), gt_margin=0.2, focal_alpha=0.25, focal_gamma=2.0, reg_weight=1.0,
+                    corner_weight=1.0, beta=1.0 / 9.0, pre_nms=1024, score_thresh=0.05, nms_thresh=0.1,
+                    max_detections=100)
+
+
+# ---------------------------------------------------------------------------------- targets
+
+
+def centreness(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """3DSSD's centre-ness of each point in its box: ``points [N, 3+]``, ``boxes [N, 7]`` -> ``[N]``.
+
+    In the box frame (x along the heading), with ``f, b``, ``l, r``, ``t, d`` the distances to the
+    two faces across the length, width and height,
+    ``c = (min(f, b) / max(f, b) * min(l, r) / max(l, r) * min(t, d) / max(t, d)) ** (1/3)``:
+    1 at the centre, 0 on a face, 0 outside the box."""
+    local = canonical_transform(points[:, None, :3], boxes)[:, 0].abs()
+    half = boxes[:, 3:6] / 2
+    ratio = ((half - local) / (half + local).clamp_min(1e-6)).clamp(0.0, 1.0)
+    return ratio.prod(-1).pow(1.0 / 3.0)
+
+
+def class_targets(fg: torch.Tensor, cls: torch.Tensor, fg_centreness: torch.Tensor, num_classes: int) -> torch.Tensor:
+    """Soft one-hot classification targets ``[B, N, K]``: the centre-ness ``fg_centreness [F]`` of
+    each foreground point (in the order of ``nonzero(fg == 1)``) in its class column ``cls [B, N]``,
+    0 elsewhere."""
+    target = fg_centreness.new_zeros(*fg.shape, num_classes)
+    b, i = torch.nonzero(fg == 1, as_tuple=True)
+    target[b, i, cls[b, i]] = fg_centreness
+    return target
+
+
+# ------------------------------------------------------------------------------------ losses
+
+
+def soft_focal_loss(logits: torch.Tensor, targets: torch.Tensor, gamma: float = 2.0,
+                    alpha: float | None = 0.25) -> torch.Tensor:
+    """Sigmoid focal loss with soft targets in [0, 1] (the quality focal loss of Li et al. 2020):
+    ``BCE(z, t) * |sigmoid(z) - t| ** gamma * alpha_t``, ``alpha_t = alpha`` where ``t > 0`` and
+    ``1 - alpha`` where ``t = 0`` (``alpha`` None: 1). With 0 / 1 targets it is
+    :func:`pointenet.nn.dse.focal_loss`. Elementwise: ``[...]`` -> ``[...]``."""
+    t = targets.to(logits.dtype)
+    bce = F.binary_cross_entropy_with_logits(logits, t, reduction="none")
+    loss = bce * (torch.sigmoid(logits) - t).abs().pow(gamma)
+    if alpha is None or alpha < 0:
+        return loss
+    return loss * torch.where(t > 0, alpha, 1.0 - alpha)
+
+
+def corner_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean smooth-L1 (beta 1) of the distances between the eight corners of ``pred`` and ``gt``
+    boxes ``[F, 7]`` (the heading is regressed in full, so no 180-degree folding)."""
+    d = (box_corners(pred) - box_corners(gt)).norm(dim=-1)
+    return F.smooth_l1_loss(d, torch.zeros_like(d), beta=1.0)
+
+
+def ssd_loss(coder: ResidualCoder, mean_sizes: torch.Tensor, cfg: dict, xyz, cls, reg, fg, pcls, pbox,
+             gt_boxes) -> dict:
+    """The head's losses of a batch (see the module docstring): ``ssd_cls``, ``ssd_reg``,
+    ``ssd_corner``, and ``fg_centreness`` (the mean target of the foreground points, detached).
+
+    Shapes: ``xyz [B, N, 3]``, ``cls [B, N, K]``, ``reg [B, N, 8]``, ``fg / pcls / pbox [B, N]``
+    (:func:`~.targets.point_targets`), ``gt_boxes`` one ``[M_b, 7]`` per frame, ``mean_sizes [K, 3]``."""
+    b, i = torch.nonzero(fg == 1, as_tuple=True)
+    n_fg = max(len(b), 1)
+    if len(b):
+        boxes = torch.cat(gt_boxes)[flat_box_index(pbox, gt_boxes)[b, i]]
+        mean = mean_sizes[pcls[b, i]].to(xyz.dtype)
+        pred = point_boxes(coder, xyz[b, i], reg[b, i], mean)
+        with torch.no_grad():
+            t = centreness(pred[:, :3], boxes).to(cls.dtype)      # at the voted centres
+        code = coder.encode(boxes, coder.anchors_from_points(xyz[b, i], mean)).to(reg.dtype)
+        reg_loss = F.smooth_l1_loss(reg[b, i], code, beta=cfg["beta"], reduction="none").sum(1).mean()
+        corners = corner_loss(pred, boxes)
+    else:
+        t = cls.new_zeros(0)
+        reg_loss = corners = reg.sum() * 0.0
+    target = class_targets(fg, pcls, t, cls.shape[-1])
+    per = soft_focal_loss(cls, target, cfg["focal_gamma"], cfg["focal_alpha"]).sum(-1)
+    cls_loss = (per * (fg >= 0).to(per.dtype)).sum() / n_fg
+    return {"ssd_cls": cls_loss, "ssd_reg": reg_loss * cfg["reg_weight"], "ssd_corner": corners * cfg["corner_weight"],
+            "fg_centreness": t.mean() if len(t) else cls.new_zeros(())}
+
+
+# ---------------------------------------------------------------------------------- inference
+
+
+def nms_per_class(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, iou_threshold: float,
+                  max_out: int) -> torch.Tensor:
+    """Rotated BEV NMS (:func:`~pointenet.ops.boxes.nms_rotated`) within each class, then the best
+    ``max_out`` over all classes: ``boxes [P, 7]``, ``scores [P]``, ``labels [P]`` -> indices
+    ``[K]`` into ``P``, by descending score."""
+    kept = []
+    for k in labels.unique().tolist():
+        idx = torch.nonzero(labels == k).squeeze(1)
+        kept.append(idx[nms_rotated(boxes[idx], scores[idx], iou_threshold, max_out=max_out)])
+    if not kept:
+        return torch.zeros(0, dtype=torch.long, device=boxes.device)
+    keep = torch.cat(kept)
+    order = torch.sort(scores[keep], descending=True, stable=True).indices[:max_out]
+    return keep[order]
+
+
+# ------------------------------------------------------------------------------------ the model
+
+
+@register_model("point-ssd", task="detection")
+class PointSSD(PointDetector):
+    """Single-stage point-based detector, 3DSSD-style centre-ness-aware (see
+    :mod:`pointenet.models.detector.single_stage`).
+
+    Args:
+        classes: detected KITTI types (default Car, Pedestrian, Cyclist).
+        mean_sizes: ``{class: (l, w, h)}``; default :data:`~.detector.MEAN_SIZES`.
+        in_channels: 4 (xyz + reflectance) or 3.
+        num_points: points per frame the model is built for (recorded; frames may differ).
+        backbone: :class:`~.backbone.PointNet2Backbone` arguments (default
+            :data:`~.backbone.KITTI_BACKBONE`).
+        plugin: ``none``, ``mge``, ``mge_dse`` or ``mge_dse_nod``.
+        plugin_size: ``kitti`` or ``slim`` (:data:`~pointenet.models.scene.SCENE_SIZES`).
+        plugin_args: more :class:`~pointenet.models.scene.PointeNetPlugin` arguments.
+        plugin_weight: weight of the plug-in's DSE loss.
+        head: head options (:data:`SSD_DEFAULTS`).
+
+    ``forward(points [B, N, 3 + extra])`` in eval mode returns one dict per frame: ``boxes [K, 7]``
+    (LiDAR frame), ``scores [K]``, ``labels [K]``, ``seg_scores [N]`` (each point's best class
+    score, i.e. its predicted centre-ness: a foreground point scores below 0.5 unless its vote lands
+    near the centre, so ``seg_iou`` reads lower than PointRCNN's) and ``dse_scores [N]`` (or None).
+    In training mode, ``forward(points, gt_boxes, gt_labels)`` (label -1: ignored) returns the
+    scalar losses (``loss`` the total), ``fg_centreness`` and ``seg_correct`` / ``seg_count``.
+    """
+
+    def __init__(self, classes=CLASSES, mean_sizes: dict | None = None, in_channels: int = 4,
+                 num_points: int = 16384, backbone: dict | None = None, plugin: str = "none",
+                 plugin_size: str = "kitti", plugin_args: dict | None = None, plugin_weight: float = 1.0,
+                 head: dict | None = None):
+        super().__init__(classes, mean_sizes, in_channels, num_points, plugin)
+        self.head_cfg = _merged(SSD_DEFAULTS, head, "head")
+        self._build_features(backbone, plugin, plugin_size, plugin_args, plugin_weight)
+        self.coder = ResidualCoder(encode_angle_by_sincos=True)
+        hidden = list(self.head_cfg["head_dims"])
+        self.cls_head = mlp_head(self.feature_dim, hidden, len(self.classes))
+        torch.nn.init.constant_(self.cls_head[-1].bias, -math.log(99.0))   # focal-loss prior 0.01
+        self.reg_head = mlp_head(self.feature_dim, hidden, self.coder.code_size)
+
+    @property
+    def rpn_cfg(self) -> dict:
+        """The head options under PointRCNN's stage-1 name (``tasks/detection.py`` reads
+        ``rpn_cfg["gt_margin"]``)."""
+        return self.head_cfg
+
+    def head(self, points: torch.Tensor):
+        """``points [B, N, 3+]`` -> ``(features [B, N, C], plug-in output or None, cls [B, N, K],
+        reg [B, N, 8])``."""
+        feat, plug = self.point_features(points)
+        return feat, plug, self.cls_head(feat), self.reg_head(feat)
+
+    def _train_forward(self, points, gt_boxes, gt_labels) -> dict:
+        feat, plug, cls, reg = self.head(points)
+        margin = self.head_cfg["gt_margin"]
+        gt_boxes, gt_labels, fg, pcls, pbox = self.point_labels(points, gt_boxes, gt_labels, margin)
+        out = ssd_loss(self.coder, self.mean_sizes, self.head_cfg, points[..., :3], cls, reg, fg, pcls, pbox,
+                       gt_boxes)
+        out["plugin"] = self.plugin_loss(plug, fg, feat)
+        out["loss"] = out["ssd_cls"] + out["ssd_reg"] + out["ssd_corner"] + out["plugin"]
+        out.update(self.seg_stats(cls.detach().sigmoid().max(-1).values, fg))
+        return out
+
+    @torch.no_grad()
+    def detections(self, xyz: torch.Tensor, cls: torch.Tensor, reg: torch.Tensor) -> dict:
+        """One frame's detections: ``xyz [N, 3]``, ``cls [N, K]``, ``reg [N, 8]`` -> ``{boxes [D, 7],
+        scores [D], labels [D]}`` (top-k, score threshold, decoding, NMS per class)."""
+        c = self.head_cfg
+        score, label = cls.float().sigmoid().max(-1)
+        top = score.topk(min(int(c["pre_nms"]), len(score))).indices
+        top = top[score[top] >= c["score_thresh"]]
+        boxes = point_boxes(self.coder, xyz[top].float(), reg[top].float(), self.mean_sizes[label[top]])
+        keep = nms_per_class(boxes, score[top], label[top], c["nms_thresh"], int(c["max_detections"]))
+        return {"boxes": boxes[keep], "scores": score[top][keep], "labels": label[top][keep]}
+
+    @torch.no_grad()
+    def _detect(self, points: torch.Tensor) -> list[dict]:
+        _, plug, cls, reg = self.head(points)
+        seg, dse = cls.sigmoid().max(-1).values, self.dse_scores(plug)
+        out = []
+        for b in range(len(points)):
+            out.append(self.detections(points[b, :, :3], cls[b], reg[b]))
+            out[-1]["seg_scores"] = seg[b]
+            out[-1]["dse_scores"] = dse[b] if dse is not None else None
+        return out
