@@ -49,9 +49,11 @@ def test_points_look_like_a_kitti_scan(frames):
         assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 1
         rng = np.linalg.norm(pts[:, :3], axis=1)
         assert rng.max() <= sensor.max_range + 0.2
-        # the ground is the lowest surface, 1.73 m below the sensor; nothing lies below it
-        assert abs(np.percentile(pts[:, 2], 1) + sensor.height) < 0.1
-        assert pts[:, 2].min() > -sensor.height - 0.15
+        # the ground is the lowest surface (1.73 m below the sensor under it, not flat); nothing lies below it
+        above = pts[:, 2] - f["ground"].height(pts[:, 0], pts[:, 1])
+        assert abs(np.percentile(above, 1)) < 0.05 and above.min() > -0.15
+        z0, gx, gy = f["ground"].height_and_gradient(0.0, 0.0)     # the ego stands on it, level
+        assert abs(z0 + sensor.height) < 1e-9 and abs(gx) < 1e-9 and abs(gy) < 1e-9
         # 360 degree sweep: points in every azimuth quadrant
         az = np.arctan2(pts[:, 1], pts[:, 0])
         assert all(((az >= a) & (az < a + math.pi / 2)).sum() > 1000 for a in (-math.pi, -math.pi / 2, 0, math.pi / 2))
@@ -103,8 +105,9 @@ def test_labelled_boxes_hold_their_points(frames):
         assert (f["gt_num_points"] >= MIN_POINTS).all()
         # the object's own hits stay inside its box despite the range noise
         assert counts.sum() >= 0.9 * f["gt_num_points"].sum()
-        # objects stand on the ground and do not overlap each other
-        np.testing.assert_allclose(boxes[:, 2] - boxes[:, 5] / 2, -Sensor().height, atol=1e-9)
+        # objects stand on the ground (under their centre) and do not overlap each other
+        np.testing.assert_allclose(boxes[:, 2] - boxes[:, 5] / 2, f["ground"].height(boxes[:, 0], boxes[:, 1]),
+                                   atol=1e-9)
         iou = bev_iou(torch.from_numpy(boxes), torch.from_numpy(boxes)).numpy()
         np.testing.assert_allclose(iou - np.diag(np.diag(iou)), 0, atol=1e-12)
 
@@ -151,13 +154,16 @@ def test_labels_lie_in_the_image_and_spread_over_difficulties(frames):
 
 
 def test_object_sizes_are_realistic(frames):
-    means = {"Car": (1.53, 1.62, 3.9), "Pedestrian": (1.75, 0.62, 0.8)}
+    """KITTI-like sizes: within SIZE_CLIP standard deviations of the class means (camera order h, w, l)."""
+    from pointenet.data.lidar_sim.shapes import LABEL_CLASSES, SIZE_CLIP
+
     for f in frames:
         ann = f["annotation"]
-        for name, mean in means.items():
+        for name in ("Car", "Pedestrian", "Cyclist"):
+            mean, std = (np.array(v)[::-1] for v in LABEL_CLASSES[name])
             dims = ann["dimensions"][ann["name"] == name]
             if len(dims):
-                assert (np.abs(dims - mean) < np.array(mean) * 0.3).all()
+                assert (np.abs(dims - mean) <= SIZE_CLIP * std + 1e-4).all(), (name, dims)
 
 
 def test_cli_simulate(tmp_path, capsys):

@@ -146,8 +146,9 @@ class SimulatedScenes(_Scenes):
 
     Frame ``i`` is ``simulate_frame((frame_seed, SPLIT_CODES[split], i))``: train, val and test
     frames come from disjoint seeds. ``cache``: optional folder where generated frames are stored
-    (``.npz``, about 0.3 MB each) and read back by later runs (the simulator takes about half a
-    second per frame); ``"auto"`` is ``$XDG_CACHE_HOME/pointenet/simulated`` (default
+    (``sim-v{SIMULATOR_VERSION}-{frame_seed}-{split code}-{i}.npz``, about 0.3 MB each) and read
+    back by later runs (the simulator takes about half a second per frame; frames of an older
+    simulator version are not reused); ``"auto"`` is ``$XDG_CACHE_HOME/pointenet/simulated`` (default
     ``~/.cache/pointenet/simulated``). ``sampling``: the rule of :func:`sample_points`.
     """
 
@@ -172,11 +173,11 @@ class SimulatedScenes(_Scenes):
         return (self.frame_seed, SPLIT_CODES[self.split], int(index))
 
     def _load(self, index: int) -> dict:
-        from .lidar_sim import default_calibration, simulate_frame
+        from .lidar_sim import SIMULATOR_VERSION, default_calibration, simulate_frame
 
         path = None
         if self.cache is not None:
-            path = self.cache / ("sim-%d-%d-%d.npz" % self._seed(index))
+            path = self.cache / ("sim-v%d-%d-%d-%d.npz" % (SIMULATOR_VERSION, *self._seed(index)))
             if path.is_file():
                 return self._from_npz(path, index, default_calibration())
         f = simulate_frame(self._seed(index))

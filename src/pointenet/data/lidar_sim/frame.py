@@ -26,13 +26,16 @@ def simulate_frame(seed: int | Sequence[int] = 0, sensor: Sensor | None = None) 
     the objects in the camera view, DontCare regions last; ``calib`` (:func:`default_calibration`);
     ``image_size`` ``(375, 1242)``; ``gt_boxes`` float64 ``[M, 7]`` LiDAR boxes and ``gt_names``
     ``[M]`` of the annotation's non-DontCare rows (same order); ``gt_num_points`` int ``[M]``:
-    LiDAR points on each of those objects.
+    LiDAR points on each of those objects; ``point_object`` int64 ``[N]``: the row of ``gt_boxes``
+    whose object each point was hit on (-1: the ground, a distractor or an unlabelled object);
+    ``ground``: the frame's :class:`~.ground.Ground` (``ground.height(x, y)``, LiDAR frame).
     """
     sensor = sensor or Sensor()
     rng = np.random.default_rng(seed)
-    objects, distract, road = generate_street(rng)
-    boxes, prims = _primitives(objects, distract, road, -sensor.height, rng)
-    caster = Caster(sensor, phase=rng.uniform(0, 2 * math.pi / sensor.num_azimuths))
+    objects, distract, road = generate_street(rng, sensor.height)
+    ground = road["ground"]
+    boxes, prims = _primitives(objects, distract, road, ground, rng)
+    caster = Caster(sensor, phase=rng.uniform(0, 2 * math.pi / sensor.num_azimuths), ground=ground)
     reached = caster.cast(prims, rng)
     owner_table = np.array([p.owner for p in prims] + [-1])          # index -1: the ground or nothing
     points, owner = _points(caster, prims, owner_table, road, sensor, rng)
@@ -40,22 +43,26 @@ def simulate_frame(seed: int | Sequence[int] = 0, sensor: Sensor | None = None) 
     calib = default_calibration()
     ann, keep_rows = annotate(objects, boxes, counts, occlusion, calib)
     gt = [i for i in keep_rows if i >= 0]
+    row = np.full(len(objects) + 1, -1, dtype=np.int64)               # object index -> gt row (index -1: none)
+    row[gt] = np.arange(len(gt))
     return {"points": points, "annotation": ann, "calib": calib, "image_size": IMAGE_SIZE,
             "gt_boxes": boxes[gt].reshape(-1, 7), "gt_names": np.array([objects[i][0] for i in gt], dtype=object),
-            "gt_num_points": counts[gt].astype(np.int64)}
+            "gt_num_points": counts[gt].astype(np.int64), "point_object": row[owner], "ground": ground}
 
 
-def _primitives(objects, distract, road, ground_z: float, rng):
-    """LiDAR-frame boxes ``[M, 7]`` of the street's objects, and the primitives of the objects
-    (owner: the object's index) and distractors (owner -1)."""
+def _primitives(objects, distract, road, ground, rng):
+    """LiDAR-frame boxes ``[M, 7]`` of the street's objects, upright on the ground (bottom at the
+    ground's height under their centre), and the primitives of the objects (owner: the object's
+    index) and distractors (owner -1)."""
     prims: list[Primitive] = []
     boxes = np.zeros((len(objects), 7))
     for i, (cls, (x, y, l, w, h, yaw)) in enumerate(objects):
         lx, ly = road_to_lidar(x, y, road)
+        ground_z = float(ground.height(lx, ly))
         box = (lx, ly, ground_z + h / 2, l, w, h, float(wrap_angle(yaw + road["heading"])))
         boxes[i] = box
         prims += place_parts(object_parts(cls, l, w, h, rng), box, ground_z, i)
-    prims += [distractor_primitive(geom, albedo, porosity, road, ground_z) for geom, albedo, porosity in distract]
+    prims += [distractor_primitive(geom, albedo, porosity, road, ground) for geom, albedo, porosity in distract]
     return boxes, prims
 
 

@@ -2,7 +2,8 @@
 
 Rays leave the sensor's origin; each primitive is intersected only with the rays of its angular
 window (its bounding circle's azimuth span and its z range's elevation span), in vectorised numpy.
-The ground plane ``z = -height`` is every downward ray's first candidate.
+The ground (:class:`~.ground.Ground`; default the plane ``z = -height``) gives every ray its first
+candidate hit (:func:`~.ground.ground_hits`).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import math
 
 import numpy as np
 
+from .ground import Ground, ground_hits
 from .sensor import Sensor
 from .shapes import Primitive
 
@@ -96,10 +98,11 @@ class Caster:
 
     After :meth:`cast`, per ray: ``dirs [beams, azimuths, 3]`` its unit direction, ``t`` the
     distance of its nearest hit (inf: none), ``cos`` the cosine of incidence there and ``prim`` the
-    index of the primitive hit (-1: the ground or nothing).
+    index of the primitive hit (-1: the ground or nothing). ``ground``: the frame's ground (default
+    the flat plane ``z = -sensor.height``).
     """
 
-    def __init__(self, sensor: Sensor, phase: float):
+    def __init__(self, sensor: Sensor, phase: float, ground: Ground | None = None):
         self.sensor = sensor
         el = np.deg2rad(np.sort(np.asarray(sensor.elevations_deg, dtype=np.float64)))
         self.el = el
@@ -110,11 +113,10 @@ class Caster:
         az = self.az0 + (np.arange(self.n_az)[None, :] + offsets[:, None]) * self.res
         ce = np.cos(el)[:, None]
         self.dirs = np.stack([ce * np.cos(az), ce * np.sin(az), np.broadcast_to(np.sin(el)[:, None], az.shape)], -1)
-        dz = self.dirs[..., 2]
-        with np.errstate(divide="ignore"):
-            tg = np.where(dz < 0, -sensor.height / dz, np.inf)
+        self.ground = ground or Ground(sensor.height)
+        centre = self.az0 + (np.arange(self.n_az) + offsets.mean()) * self.res
+        tg, self.cos = ground_hits(self.ground, self.dirs, el, centre, sensor.max_range)
         self.t = tg
-        self.cos = np.abs(dz).copy()
         self.prim = np.full(tg.shape, -1, dtype=np.int32)  # -1: ground or nothing
 
     def window(self, prim: Primitive):

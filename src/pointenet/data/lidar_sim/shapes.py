@@ -13,11 +13,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Labelled classes and their mean (l, w, h) in metres and standard deviations.
-LABEL_CLASSES = {"Car": ((3.9, 1.62, 1.53), (0.25, 0.08, 0.08)),
-                 "Van": ((5.0, 1.92, 2.15), (0.3, 0.08, 0.12)),
-                 "Pedestrian": ((0.8, 0.62, 1.75), (0.12, 0.07, 0.09)),
-                 "Cyclist": ((1.76, 0.6, 1.73), (0.1, 0.05, 0.07))}
+#: Labelled classes and their mean (l, w, h) in metres and standard deviations: KITTI-like spreads
+#: (KITTI's training labels: Car l 3.9 +- 0.4, w 1.6 +- 0.1, h 1.5 +- 0.15; Pedestrian 0.8 +- 0.2,
+#: 0.6 +- 0.1, 1.75 +- 0.1; Cyclist 1.75 +- 0.2, 0.6 +- 0.1, 1.75 +- 0.1).
+LABEL_CLASSES = {"Car": ((3.9, 1.62, 1.53), (0.42, 0.1, 0.14)),
+                 "Van": ((5.05, 1.92, 2.2), (0.45, 0.12, 0.22)),
+                 "Pedestrian": ((0.8, 0.62, 1.75), (0.2, 0.1, 0.1)),
+                 "Cyclist": ((1.76, 0.6, 1.73), (0.2, 0.1, 0.1))}
+
+#: Correlations of (l, w), (l, h) and (w, h) per class: bigger cars are both longer and wider.
+SIZE_CORRELATIONS = {"Car": (0.6, 0.2, 0.3), "Van": (0.5, 0.3, 0.3), "Pedestrian": (0.3, 0.1, 0.2),
+                     "Cyclist": (0.2, 0.2, 0.2)}
+
+#: Sizes are clipped at this many standard deviations from the mean.
+SIZE_CLIP = 2.5
 
 INSET = 0.03            # primitive surfaces lie this far inside the labelled box
 
@@ -40,10 +49,13 @@ def box_part(x, y, z0, z1, l, w, yaw=0.0):
 
 
 def sample_size(rng, cls):
-    """``(l, w, h)`` of one object of class ``cls``: gaussian, clipped at 2.5 standard deviations."""
-    mean, std = LABEL_CLASSES[cls]
-    mean, std = np.asarray(mean), np.asarray(std)
-    return tuple(np.clip(rng.normal(mean, std), mean - 2.5 * std, mean + 2.5 * std))
+    """``(l, w, h)`` of one object of class ``cls``: gaussian (:data:`LABEL_CLASSES`), correlated
+    (:data:`SIZE_CORRELATIONS`), clipped at :data:`SIZE_CLIP` standard deviations."""
+    mean, std = (np.asarray(v, dtype=np.float64) for v in LABEL_CLASSES[cls])
+    r_lw, r_lh, r_wh = SIZE_CORRELATIONS[cls]
+    corr = np.array([[1.0, r_lw, r_lh], [r_lw, 1.0, r_wh], [r_lh, r_wh, 1.0]])
+    z = np.linalg.cholesky(corr) @ rng.normal(size=3)
+    return tuple(float(v) for v in np.clip(mean + std * z, mean - SIZE_CLIP * std, mean + SIZE_CLIP * std))
 
 
 def car_parts(l, w, h, rng, van=False):
@@ -74,9 +86,10 @@ def pedestrian_parts(l, w, h, rng):
     cloth = rng.uniform(0.1, 0.5)
     stride = rng.uniform(-1, 1)
     parts = []
+    leg = 0.075 * min(1.0, sx, sy)
     for side in (-1, 1):
-        parts.append((("cyl", side * stride * 0.14 * sx, side * 0.09 * sy, 0.075, 0.0, 0.48 * h), cloth))
-        arm = box_part(-side * stride * 0.08 * sx, side * 0.215 * sy, 0.45 * h, 0.79 * h, 0.1, 0.09 * sy)
+        parts.append((("cyl", side * stride * 0.14 * sx, side * 0.09 * sy, leg, 0.0, 0.48 * h), cloth))
+        arm = box_part(-side * stride * 0.08 * sx, side * 0.2 * sy, 0.45 * h, 0.79 * h, 0.1 * min(1.0, sx), 0.09 * sy)
         parts.append((arm, cloth))
     parts.append((box_part(0, 0, 0.47 * h, 0.8 * h, 0.24 * sx, 0.34 * sy), cloth))
     r = 0.105
@@ -91,7 +104,7 @@ def cyclist_parts(l, w, h, rng):
     cloth = rng.uniform(0.1, 0.5)
     parts = [(box_part(side * 0.5 * sx, 0, 0.0, 0.64 * sz, 0.64 * sx, 0.05), 0.1) for side in (-1, 1)]
     parts.append((box_part(0, 0, 0.45 * sz, 0.72 * sz, 0.8 * sx, 0.05), 0.4))
-    parts.append((box_part(0.42 * sx, 0, 0.95 * sz, 1.02 * sz, 0.06, 0.5 * sy), 0.4))
+    parts.append((box_part(0.42 * sx, 0, 0.95 * sz, 1.02 * sz, 0.06, 0.45 * sy), 0.4))
     parts.append((box_part(-0.05 * sx, 0, 0.45 * sz, 0.95 * sz, 0.3 * sx, 0.3 * sy), cloth))
     parts.append((box_part(0.02 * sx, 0, 0.95 * sz, 1.45 * sz, 0.35 * sx, 0.4 * sy), cloth))
     r = 0.11
@@ -109,7 +122,8 @@ def object_parts(cls, l, w, h, rng):
 
 
 def place_parts(parts, box, ground_z, owner) -> list[Primitive]:
-    """Object-frame parts (z from the ground) -> LiDAR-frame primitives of the object ``box``."""
+    """Object-frame parts (z from the ground) -> LiDAR-frame primitives of the object ``box``
+    standing upright on the ground at height ``ground_z`` (the ground's height at its centre)."""
     x, y, _, _, _, _, yaw = box
     c, s = math.cos(yaw), math.sin(yaw)
     out = []

@@ -1,10 +1,14 @@
 """Procedural street layout, in a road frame: X along the road, Y to the left, road centre Y = 0.
 
-A street has 2-4 travel lanes (right-hand traffic), parking strips, sidewalks and sometimes a
-cross street; along both sides stand buildings, fences or hedges (open areas: only fences and
-hedges, sometimes a parking lot behind), poles and trees. Labelled objects are parked rows, moving
-and cross traffic, pedestrians (some crossing, some in groups) and cyclists near the kerb; clutter
-(bins, boxes, bollards) stands on the sidewalks. Footprints never overlap (:class:`Layout`).
+A street has 2-4 travel lanes (right-hand traffic), parking strips (parallel, or angled bays),
+sidewalks and sometimes a cross street; along both sides stand buildings, fences or hedges (open
+areas: only fences and hedges, sometimes a parking lot behind), poles and trees. Labelled objects
+are parked rows (a few cars pulling out), moving traffic (some changing lanes or turning), cross
+traffic and cars turning at the crossing, pedestrians (any heading; some crossing, some in groups)
+and cyclists (mostly riding near the kerb with the traffic, some on the sidewalk or crossing);
+clutter (bins, boxes, bollards) stands on the sidewalks. Footprints never overlap (:class:`Layout`).
+The ground is not flat (:class:`~.ground.Ground`: camber, sidewalks, a vertical curve, undulations);
+everything stands on it.
 
 Every draw comes from one generator in a fixed order, so a street is a pure function of its seed.
 """
@@ -15,7 +19,13 @@ import math
 
 import numpy as np
 
+from .ground import Ground
 from .shapes import LABEL_CLASSES, Primitive, box_part, sample_size
+
+
+#: Mean number of pedestrians (not counting the groups around some) and cyclists a street draws.
+PEDESTRIANS_PER_STREET = 3.0
+CYCLISTS_PER_STREET = 2.8
 
 
 class Layout:
@@ -58,23 +68,27 @@ class Street:
 
     ``objects`` are the labelled objects ``(cls, (X, Y, l, w, h, yaw))``; ``distract`` the
     distractor primitives ``(geom, albedo, porosity)`` with z from the ground; ``road`` the
-    parameters of the ground's markings and of the ego pose (:func:`road_to_lidar`).
+    parameters of the ground's markings and of the ego pose (:func:`road_to_lidar`), and the
+    ground itself (``road["ground"]``, a :class:`~.ground.Ground`).
     """
 
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator, sensor_height: float = 1.73):
         self.rng = rng
         self.n_lanes = int(rng.choice([2, 2, 3, 4]))
         lane_w = rng.uniform(3.0, 3.7)
         self.travel = self.n_lanes * lane_w / 2                  # half width of the travel lanes
         self.parking = {side: rng.random() < 0.65 for side in (-1, 1)}
-        self.edge = {side: self.travel + 2.3 * self.parking[side] for side in (-1, 1)}   # |Y| of each kerb
+        self.angled = {side: self.parking[side] and rng.random() < 0.08 for side in (-1, 1)}   # angled bays
+        self.edge = {side: self.travel + (5.0 if self.angled[side] else 2.3 * self.parking[side])
+                     for side in (-1, 1)}                                                        # |Y| of each kerb
         self.lanes = -self.travel + (np.arange(self.n_lanes) + 0.5) * lane_w
         self.forward = np.arange(self.n_lanes) < self.n_lanes / 2      # right-hand traffic: right lanes go +X
         y_ego = float(rng.choice(self.lanes[self.forward])) + rng.normal(0, 0.2)
         self.sidewalk = rng.uniform(2.0, 5.0)
         self.road = {"edges": (-self.edge[-1], self.edge[1]), "travel": self.travel, "y_ego": y_ego,
                      "heading": rng.uniform(-0.12, 0.12), "lanes": self.lanes, "asphalt": rng.uniform(0.1, 0.2),
-                     "pavement": rng.uniform(0.22, 0.4)}
+                     "pavement": rng.uniform(0.22, 0.4), "sidewalk": self.sidewalk}
+        self.road["ground"] = Ground.random(rng, self.road, sensor_height)
         self.layout = Layout()
         self.layout.add((-0.9, y_ego, 4.6, 2.0, 0.0), margin=2.0)   # the ego vehicle and a clearance around it
         self.objects: list[tuple[str, tuple[float, ...]]] = []
@@ -100,13 +114,14 @@ class Street:
         return None
 
 
-def generate_street(rng: np.random.Generator):
+def generate_street(rng: np.random.Generator, sensor_height: float = 1.73):
     """Labelled objects ``[(cls, (X, Y, l, w, h, yaw))]`` and distractor primitives (road frame).
 
     Returns ``(objects, distractors, road)`` where ``distractors`` are ``(geom, albedo, porosity)``
-    with z measured from the ground, and ``road`` the parameters of the ground's markings.
+    with z measured from the ground, and ``road`` the parameters of the ground's markings and the
+    ground (``road["ground"]``, for a sensor ``sensor_height`` above it).
     """
-    st = Street(rng)
+    st = Street(rng, sensor_height)
     for side in (-1, 1):
         _add_frontage(st, side)
     for side in (-1, 1):
@@ -210,78 +225,141 @@ def _add_clutter(st: Street) -> None:
 
 
 def _add_parked_row(st: Street, side: int) -> None:
-    """Cars and vans parked along the kerb of one side, with gaps, none in the cross street."""
+    """Cars and vans parked along the kerb of one side, with gaps, none in the cross street.
+
+    Parallel parking: facing either way, a few degrees off the kerb (one car in twenty pulling out,
+    8-25 degrees towards the lane); on a side with angled bays, a stretch of them (:func:`_add_angled_row`)."""
     rng = st.rng
+    bays = _add_angled_row(st, side) if st.angled[side] else (math.inf, math.inf)
+    with_traffic = 0.0 if side < 0 else math.pi
     x = rng.uniform(-25, 8)
     while x < 60:
         cls = st.car_class()
         l = LABEL_CLASSES[cls][0][0]
-        if rng.random() < 0.75 and not st.in_cross(x):
-            yaw = (0.0 if rng.random() < 0.6 else math.pi) + rng.normal(0, 0.04)
+        if rng.random() < 0.75 and not st.in_cross(x) and not bays[0] - l - 1 < x < bays[1] + 1:
             w = LABEL_CLASSES[cls][0][1]
-            got = st.add_object(cls, x + l / 2, side * (st.edge[side] - w / 2 - 0.25), yaw, 0.3)
+            y = side * (st.edge[side] - w / 2 - 0.25)
+            if rng.random() < 1 / 20:
+                yaw, y = with_traffic + rng.uniform(0.14, 0.44), y - side * 0.5
+            else:
+                yaw = (0.0 if rng.random() < 0.6 else math.pi) + rng.normal(0, 0.06)
+            got = st.add_object(cls, x + l / 2, y, yaw, 0.3)
             l = got or l
         x += l + rng.uniform(0.6, 6.0)
 
 
+def _add_angled_row(st: Street, side: int) -> tuple[float, float]:
+    """A stretch of 15-40 m of angled parking bays (45 or 60 degrees to the kerb) along one side,
+    mostly nose in; returns where it starts and ends."""
+    rng = st.rng
+    theta = math.radians(float(rng.choice([45.0, 60.0])))
+    base = (0.0 if side < 0 else math.pi) - theta          # nose in, arriving with the traffic of that side
+    pitch = rng.uniform(2.5, 2.9) / math.sin(theta)          # bay width along the kerb
+    start = x = rng.uniform(-10, 25)
+    end = x + rng.uniform(15, 40)
+    while x < end:
+        if rng.random() < 0.8 and not st.in_cross(x, 2.5):
+            cls = st.car_class()
+            l, w = LABEL_CLASSES[cls][0][:2]
+            depth = l * math.sin(theta) + w * math.cos(theta)
+            yaw = base + (math.pi if rng.random() < 0.25 else 0.0) + rng.normal(0, 0.05)
+            st.add_object(cls, x, side * (st.edge[side] - 0.3 - depth / 2), yaw, 0.2)
+        x += pitch
+    return start, end
+
+
 def _add_moving_traffic(st: Street) -> None:
-    """One to six vehicles in the travel lanes, heading with their lane's traffic."""
+    """One to six vehicles in the travel lanes, heading with their lane's traffic (a couple of
+    degrees off it; one in eight changing lanes, 4-11 degrees; one in twenty turning, 17-70)."""
     rng = st.rng
     for _ in range(int(rng.integers(1, 7))):
         k = int(rng.integers(st.n_lanes))
-        lane = float(st.lanes[k])
-        yaw = (0.0 if st.forward[k] else math.pi) + rng.normal(0, 0.03)
-        st.add_object(st.car_class(), rng.uniform(-35, 60), lane + rng.normal(0, 0.2), yaw, 1.0)
+        lane = float(st.lanes[k]) + rng.normal(0, 0.2)
+        yaw = (0.0 if st.forward[k] else math.pi) + rng.normal(0, 0.04)
+        u = rng.random()
+        if u < 0.125:
+            yaw += rng.choice([-1, 1]) * rng.uniform(0.07, 0.2)
+            lane += rng.uniform(-1.0, 1.0)
+        elif u < 0.175:
+            yaw += rng.choice([-1, 1]) * rng.uniform(0.3, 1.22)
+        st.add_object(st.car_class(), rng.uniform(-35, 60), lane, yaw, 1.0)
 
 
 def _add_cross_traffic(st: Street) -> None:
-    """Up to three vehicles in the cross street, across the road."""
+    """Up to three vehicles in the cross street, across the road, and up to two turning from one
+    street into the other (25-65 degrees off both)."""
     rng, (x_cross, width) = st.rng, st.cross
     for _ in range(int(rng.integers(0, 4))):
         side = rng.choice([-1, 1])
         far = rng.choice([-1, 1])
         st.add_object(st.car_class(), x_cross + side * width / 4, far * rng.uniform(st.edge[far] + 2, 40),
-                      side * math.pi / 2 + rng.normal(0, 0.03), 1.0)
+                      side * math.pi / 2 + rng.normal(0, 0.035), 1.0)
+    for _ in range(int(rng.integers(0, 3))):
+        k = int(rng.integers(st.n_lanes))
+        yaw = (0.0 if st.forward[k] else math.pi) + rng.choice([-1, 1]) * rng.uniform(0.44, 1.13)
+        st.add_object(st.car_class(), x_cross + rng.uniform(-width / 3, width / 3), float(st.lanes[k]), yaw, 0.8)
 
 
 def _add_parking_lot(st: Street, side: int) -> None:
-    """An open area's parking lot: a row of cars side by side, and a few parked at random."""
+    """An open area's parking lot: a row of cars side by side (one row in five in angled bays),
+    and a few parked at random."""
     rng = st.rng
     y_row = side * (st.edge[side] + st.sidewalk + rng.uniform(3, 8))
     x = rng.uniform(0, 15)
+    skew = 0.0 if rng.random() < 0.8 else rng.choice([-1, 1]) * rng.uniform(0.35, 0.6)   # angled bays
     for _ in range(int(rng.integers(2, 9))):
         if rng.random() < 0.8:
-            st.add_object(st.car_class(), x, y_row, math.pi / 2 * rng.choice([-1, 1]) + rng.normal(0, 0.08), 0.3)
-        x += rng.uniform(2.5, 3.2)
-    for _ in range(int(rng.integers(0, 4))):
+            yaw = math.pi / 2 * rng.choice([-1, 1]) + skew + rng.normal(0, 0.08)
+            st.add_object(st.car_class(), x, y_row, yaw, 0.3)
+        x += rng.uniform(2.5, 3.2) / math.cos(skew)
+    for _ in range(int(rng.integers(0, 3))):
         st.add_object(st.car_class(), rng.uniform(0, 45), side * rng.uniform(st.edge[side] + st.sidewalk + 2, 35),
                       rng.uniform(-math.pi, math.pi), 0.4)
 
 
 def _add_pedestrians(st: Street) -> None:
-    """Pedestrians on the sidewalks (one in five crossing the road), some with a group around them."""
+    """Pedestrians, any heading: on the sidewalks, one in five crossing the road, one in ten on a
+    parking strip; some with a group around them. A pedestrian whose spot is taken tries twice more."""
     rng, edge = st.rng, st.edge
-    for _ in range(min(8, int(rng.poisson(2.2)))):
-        side = rng.choice([-1, 1])
-        if rng.random() < 0.2:
-            x, y = rng.uniform(5, 35), rng.uniform(-edge[-1], edge[1])
-        else:
-            x, y = rng.uniform(-10, 50), side * (edge[side] + rng.uniform(0.5, st.sidewalk - 0.3))
-        if st.add_object("Pedestrian", x, y, rng.uniform(-math.pi, math.pi), 0.3) and rng.random() < 0.3:
-            for _ in range(int(rng.integers(1, 4))):
-                st.add_object("Pedestrian", x + rng.normal(0, 1.0), y + rng.normal(0, 0.7),
-                              rng.uniform(-math.pi, math.pi), 0.15)
+    for _ in range(min(10, int(rng.poisson(PEDESTRIANS_PER_STREET)))):
+        for _attempt in range(3):
+            side = rng.choice([-1, 1])
+            u = rng.random()
+            if u < 0.2:
+                x, y = rng.uniform(5, 35), rng.uniform(-edge[-1], edge[1])
+            elif u < 0.3 and st.parking[side]:
+                x, y = rng.uniform(0, 45), side * rng.uniform(st.travel + 0.3, edge[side] - 0.3)
+            else:
+                x, y = rng.uniform(-5, 50), side * (edge[side] + rng.uniform(0.5, st.sidewalk - 0.3))
+            if st.add_object("Pedestrian", x, y, rng.uniform(-math.pi, math.pi), 0.3):
+                if rng.random() < 0.3:
+                    for _ in range(int(rng.integers(1, 4))):
+                        st.add_object("Pedestrian", x + rng.normal(0, 1.0), y + rng.normal(0, 0.7),
+                                      rng.uniform(-math.pi, math.pi), 0.15)
+                break
 
 
 def _add_cyclists(st: Street) -> None:
-    """Cyclists near the road edge, mostly riding with the traffic of their side."""
-    rng = st.rng
-    for _ in range(min(4, int(rng.poisson(0.9)))):
-        side = rng.choice([-1, 1])
-        yaw = (0.0 if side < 0 else math.pi) + rng.normal(0, 0.1)
-        if rng.random() < 0.25:
-            yaw = rng.uniform(-math.pi, math.pi)
-        st.add_object("Cyclist", rng.uniform(-10, 50), side * (st.travel - rng.uniform(0.4, 1.0)), yaw, 0.4)
+    """Cyclists: mostly near the road's edge riding with the traffic of their side, some on the
+    sidewalk, some crossing the road, a few anywhere on it in any heading. Three tries each."""
+    rng, edge = st.rng, st.edge
+    for _ in range(min(8, int(rng.poisson(CYCLISTS_PER_STREET)))):
+        for _attempt in range(3):
+            side = rng.choice([-1, 1])
+            x, u = rng.uniform(-5, 55), rng.random()
+            if u < 0.65:
+                y = side * (st.travel - rng.uniform(0.4, 1.0))
+                yaw = (0.0 if side < 0 else math.pi) + rng.normal(0, 0.06)
+            elif u < 0.8:
+                y = side * (edge[side] + rng.uniform(0.5, max(0.6, st.sidewalk - 0.4)))
+                yaw = (0.0 if rng.random() < 0.5 else math.pi) + rng.normal(0, 0.1)
+            elif u < 0.9:
+                x, y = rng.uniform(5, 40), rng.uniform(-edge[-1], edge[1])
+                yaw = rng.choice([-1, 1]) * math.pi / 2 + rng.normal(0, 0.3)
+            else:
+                y, yaw = rng.uniform(-st.travel, st.travel), rng.uniform(-math.pi, math.pi)
+            if st.add_object("Cyclist", x, y, yaw, 0.4):
+                break
 
 
 # ----------------------------------------------------- from the road frame to the LiDAR frame
@@ -294,17 +372,27 @@ def road_to_lidar(x, y, road):
     return c * x - s * y, s * x + c * y
 
 
-def distractor_primitive(geom, albedo: float, porosity: float, road, ground_z: float) -> Primitive:
-    """A distractor's road-frame geometry (z from the ground) as a LiDAR-frame primitive."""
+def distractor_primitive(geom, albedo: float, porosity: float, road, ground: Ground) -> Primitive:
+    """A distractor's road-frame geometry (z from the ground) as a LiDAR-frame primitive.
+
+    Its heights count from the ground at its centre; a part that stands on the ground (bottom at
+    0: a wall, a pole, a trunk) reaches down to the lowest ground under its footprint, 5 cm below,
+    so that no gap opens under it on a slope (the part under the ground is hidden by it)."""
     x, y = road_to_lidar(geom[1], geom[2], road)
+    gc = float(ground.height(x, y))
     if geom[0] == "box":
         zc, l, w, h = geom[3:7]
-        return Primitive("box", (x, y, ground_z + zc, l, w, h, geom[7] + road["heading"]), -1, albedo, porosity)
+        yaw = geom[7] + road["heading"]
+        z0, z1 = zc - h / 2, zc + h / 2
+        z0 = ground.footprint_min(x, y, l, w, yaw, n=max(3, int(l // 4) + 2)) - 0.05 if z0 <= 1e-9 else gc + z0
+        z1 = gc + z1
+        return Primitive("box", (x, y, (z0 + z1) / 2, l, w, z1 - z0, yaw), -1, albedo, porosity)
     if geom[0] == "cyl":
         r, z0, z1 = geom[3:]
-        return Primitive("cyl", (x, y, r, ground_z + z0, ground_z + z1), -1, albedo, porosity)
+        z0 = ground.footprint_min(x, y, 2 * r, 2 * r, 0.0, 3) - 0.05 if z0 <= 1e-9 else gc + z0
+        return Primitive("cyl", (x, y, r, z0, gc + z1), -1, albedo, porosity)
     z, r = geom[3:]
-    return Primitive("sph", (x, y, ground_z + z, r), -1, albedo, porosity)
+    return Primitive("sph", (x, y, gc + z, r), -1, albedo, porosity)
 
 
 def ground_albedo(points, road, rng):
