@@ -41,7 +41,7 @@ def tiny(**kw) -> PointRCNN:
 
 @pytest.fixture(scope="module")
 def frame():
-    """One simulated training frame (5 cars, 2 pedestrians, a cyclist), 1,024 points."""
+    """One simulated training frame (3 cars, 3 vans, 3 cyclists, a pedestrian), 1,024 points."""
     return SimulatedScenes("train", 1, 1024, frame_seed=3)[0]
 
 
@@ -194,7 +194,7 @@ def test_plugin_features_are_concatenated_row_aligned(frame):
 
 def test_overfits_one_simulated_frame(frame):
     """Loss falls by a wide margin and the frame's Car BEV AP_R40 (IoU 0.7) becomes high; the
-    frame is evaluated 50 times over so that its 5 cars are more than the 40 recall slots need.
+    frame is evaluated 50 times over so that its 3 cars are more than the 40 recall slots need.
     250 steps, refinement heads without batch norm (``head_norm="none"``): so built, seeds 0-3 all
     reach BEV AP 100; with batch norm in the heads the result depends on the seed (seeds 0-3:
     25, 100, 100 and 100)."""

@@ -12,6 +12,13 @@ from . import train
 DEFAULT_PRESET = "det-sim"
 
 
+def detection_presets() -> list[str]:
+    """The shipped presets whose model is a detector."""
+    from ..models.registry import list_presets, load_preset, model_task
+
+    return [p for p in list_presets() if model_task(load_preset(p)["model"]["name"]) == "detection"]
+
+
 def add_parser(sub) -> None:
     train.add_parser(sub)  # the same arguments as `pointenet train`
     p = sub.choices["train"]
@@ -19,13 +26,13 @@ def add_parser(sub) -> None:
                      "metrics.json, progress bars); default preset det-sim on simulated frames.")
     for action in p._actions:
         if action.dest == "preset":
-            action.help = f"shipped detection preset (default: {DEFAULT_PRESET}; also det-sim-mge, " \
-                          f"det-sim-mge-dse-nod, det-sim-mge-dse, pointrcnn-kitti, pointrcnn-kitti-pointenet)"
+            others = [p for p in detection_presets() if p != DEFAULT_PRESET]
+            action.help = f"shipped detection preset (default: {DEFAULT_PRESET}; also {', '.join(others)})"
         elif action.dest == "data":
             action.help = "data set spec: simulated (default) or kitti:/path/to/kitti"
     for choice in getattr(sub, "_choices_actions", []):
         if choice.dest == "train":
-            choice.help = "train the PointRCNN-style detector (default: det-sim on simulated frames)"
+            choice.help = "train a detector (default: det-sim, PointRCNN-style, on simulated frames)"
     p.set_defaults(run=run)
 
 

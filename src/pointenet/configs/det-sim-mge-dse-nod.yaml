@@ -1,6 +1,6 @@
 # Table 7 ablation on the simulator, row 3: slim detector + MGE + DSE without the distance factor
 # (standard focal loss).
-# The four det-sim*.yaml presets are identical except `model.plugin`. Benchmark: 4,096 points per
+# The PointRCNN det-sim*.yaml presets are identical except `model.plugin` (and `plugin_args`). Benchmark: 4,096 points per
 # frame (camera field of view), simulated KITTI-like frames (pointenet.data.lidar_sim), train /
 # val / test frames from disjoint seeds; see docs/detection-results.md.
 model:

@@ -1,6 +1,6 @@
 # Single-stage host of the plug-in on the simulator, row 1: the 3DSSD-style PointSSD detector alone
 # (slim, CPU-sized).
-# The four det-sim-ssd*.yaml presets are identical except `model.plugin`; their backbone, plug-in
+# The det-sim-ssd*.yaml presets are identical except `model.plugin` (and `plugin_args`); their backbone, plug-in
 # size, data and train sections are those of the det-sim*.yaml (PointRCNN) presets, only the
 # detector head differs (model point-ssd: one per-point head, centre-ness-aware scores, rotated NMS
 # per class; pointenet.models.detector.single_stage).
