@@ -1,0 +1,61 @@
+# Single-stage host of the plug-in on the simulator, extra row: slim PointSSD + MGE + DSE with a
+# distance factor d learned from the task: eq. 8 alone trains the distance branch.
+# Differs from det-sim-ssd-mge-dse only in `model.plugin_args.distance_target: learned`, exactly as
+# det-sim-mge-dse-learned differs from det-sim-mge-dse (the PointRCNN rows): no cross-entropy to the
+# range map; eq. 8 sees d~ = d_min * d / <d> (mean over the batch's labelled points, not detached),
+# whose scale is fixed so that the loss cannot shrink d (see docs/paper-notes.md, "d learned from
+# the task"); the distance bins' floor d_min is 0.5 instead of 0.25 (PointeNetPlugin's default for
+# this target), so d~ in [0.25, 1] with mean 0.5. Same layers and parameter count as
+# det-sim-ssd-mge-dse.
+# Everything else is det-sim-ssd-mge-dse.yaml's: backbone, plug-in size, data and train sections of
+# the det-sim*.yaml (PointRCNN) presets, only the detector head differs (model point-ssd;
+# pointenet.models.detector.single_stage).
+model:
+  name: point-ssd
+  classes: [Car, Pedestrian, Cyclist]
+  in_channels: 4
+  num_points: 4096
+  plugin: mge_dse
+  plugin_size: slim
+  plugin_weight: 1.0
+  plugin_args:
+    distance_target: learned   # d shaped by eq. 8 (normalised to mean d_min), not fitted to range
+  backbone:
+    npoints: [1024, 256, 64, 16]
+    radii: [[0.2, 1.0], [1.0, 2.0], [2.0, 4.0], [4.0, 8.0]]
+    nsamples: [[16, 32], [16, 32], [16, 32], [16, 32]]
+    mlps:
+      - [[16, 16, 32], [16, 16, 32]]
+      - [[32, 32, 64], [32, 32, 64]]
+      - [[64, 64, 128], [64, 64, 128]]
+      - [[128, 128, 256], [128, 128, 256]]
+    fp_mlps: [[64, 64], [64, 64], [128, 128], [128, 128]]
+  head:
+    head_dims: [64, 64]  # hidden widths of the class and box heads
+    beta: 0.111          # smooth-L1 beta of the residual box code
+    corner_weight: 1.0
+    pre_nms: 1024        # best scoring points decoded at inference
+    score_thresh: 0.05
+    nms_thresh: 0.1      # BEV IoU of the per-class rotated NMS
+    max_detections: 50
+data:
+  spec: simulated
+  num_points: 4096
+  train_size: 240
+  val_size: 40
+  test_size: 100
+  frame_seed: 0
+  sampling: far        # points kept per frame: far (PointRCNN), random or stratified
+  cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
+train:
+  epochs: 3
+  batch_size: 2
+  optimizer: adamw
+  lr: 0.003
+  min_lr: 0.0001
+  weight_decay: 0.01
+  scheduler: cosine
+  augment: [flip, rotate, scale]
+  rotate_range: 0.785
+  scale_range: [0.95, 1.05]
+  seed: 0

@@ -1,0 +1,60 @@
+# Single-stage host of the plug-in on the simulator, control row: slim PointSSD + MGE + DSE without
+# the distance factor, trained with the focal loss without a class weight (alpha none, gamma 2).
+# Differs from det-sim-ssd-mge-dse-nod only in `model.plugin_args.alpha: null` (that row: alpha
+# 0.25), exactly as det-sim-mge-dse-nod-noalpha differs from det-sim-mge-dse-nod (the PointRCNN
+# rows), and from det-sim-ssd-mge-dse only in d: both have no class weight, and the focal loss here
+# is 2 x eq. 8 at the constant d = 1/2 (eq. 8: weight d, exponent 1/d); no distance branch (360
+# parameters fewer) and so no distance cross-entropy. Same layers as det-sim-ssd-mge-dse-nod.
+# The plug-in's alpha is the DSE loss's only; the detector head's own focal loss is unchanged.
+# Everything else is det-sim-ssd-mge-dse.yaml's: backbone, plug-in size, data and train sections of
+# the det-sim*.yaml (PointRCNN) presets, only the detector head differs (model point-ssd;
+# pointenet.models.detector.single_stage).
+model:
+  name: point-ssd
+  classes: [Car, Pedestrian, Cyclist]
+  in_channels: 4
+  num_points: 4096
+  plugin: mge_dse_nod
+  plugin_size: slim
+  plugin_weight: 1.0
+  plugin_args:
+    alpha: null        # focal loss without class weight (det-sim-ssd-mge-dse-nod: 0.25); gamma 2
+  backbone:
+    npoints: [1024, 256, 64, 16]
+    radii: [[0.2, 1.0], [1.0, 2.0], [2.0, 4.0], [4.0, 8.0]]
+    nsamples: [[16, 32], [16, 32], [16, 32], [16, 32]]
+    mlps:
+      - [[16, 16, 32], [16, 16, 32]]
+      - [[32, 32, 64], [32, 32, 64]]
+      - [[64, 64, 128], [64, 64, 128]]
+      - [[128, 128, 256], [128, 128, 256]]
+    fp_mlps: [[64, 64], [64, 64], [128, 128], [128, 128]]
+  head:
+    head_dims: [64, 64]  # hidden widths of the class and box heads
+    beta: 0.111          # smooth-L1 beta of the residual box code
+    corner_weight: 1.0
+    pre_nms: 1024        # best scoring points decoded at inference
+    score_thresh: 0.05
+    nms_thresh: 0.1      # BEV IoU of the per-class rotated NMS
+    max_detections: 50
+data:
+  spec: simulated
+  num_points: 4096
+  train_size: 240
+  val_size: 40
+  test_size: 100
+  frame_seed: 0
+  sampling: far        # points kept per frame: far (PointRCNN), random or stratified
+  cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
+train:
+  epochs: 3
+  batch_size: 2
+  optimizer: adamw
+  lr: 0.003
+  min_lr: 0.0001
+  weight_decay: 0.01
+  scheduler: cosine
+  augment: [flip, rotate, scale]
+  rotate_range: 0.785
+  scale_range: [0.95, 1.05]
+  seed: 0
