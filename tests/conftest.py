@@ -31,3 +31,12 @@ def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny")
     assert main(["train", "--out", str(out), "--no-progress", *TINY]) == 0
     return out
+
+
+def run(capsys, *argv):
+    """``pointenet ARGV...`` in this process: (exit code, stdout, stderr)."""
+    from pointenet.cli.main import main
+
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err

@@ -11,7 +11,6 @@ import torch
 import yaml
 from torch import nn
 
-from pointenet.cli.main import main
 from pointenet.data.kitti_label import read_label
 from pointenet.data.lidar_sim import write_simulated_kitti
 from pointenet.data.scenes import SimulatedScenes, sample_points
@@ -23,6 +22,7 @@ from pointenet.models.detector import (PointRCNN, boxes_from_canonical, boxes_to
                                        canonical_transform, point_targets, sample_roi_points)
 from pointenet.ops.boxes import points_in_boxes
 from pointenet.tasks import detection as T
+from conftest import run
 
 #: A detector small enough to train in seconds on 1,024-point frames.
 TINY = dict(
@@ -219,11 +219,6 @@ def test_overfits_one_simulated_frame(frame):
 
 # ------------------------------------------------------------------------------- command line
 
-
-def run(capsys, *argv):
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_detect_train_predict_evaluate_end_to_end(capsys, tmp_path):

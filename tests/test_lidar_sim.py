@@ -30,6 +30,19 @@ def frames():
     return [simulate_frame((SEED, i)) for i in range(N_FRAMES)]
 
 
+def part_reach(geom) -> tuple[float, float, float, float]:
+    """How far an object part (``box``, ``cyl`` or sphere geometry, in the object's frame) reaches:
+    (|x| extent, |y| extent, lowest z, highest z)."""
+    if geom[0] == "box":
+        _, x, y, zc, pl, pw, ph, _ = geom
+        return abs(x) + pl / 2, abs(y) + pw / 2, zc - ph / 2, zc + ph / 2
+    if geom[0] == "cyl":
+        _, x, y, r, z0, z1 = geom
+        return abs(x) + r, abs(y) + r, z0, z1
+    _, x, y, z, r = geom
+    return abs(x) + r, abs(y) + r, z - r, z + r
+
+
 def test_deterministic_by_seed():
     a, b, c = simulate_frame(11), simulate_frame(11), simulate_frame(12)
     np.testing.assert_array_equal(a["points"], b["points"])
@@ -204,15 +217,7 @@ def test_object_parts_lie_inside_their_box():
             l, w, h = sample_size(rng, cls)
             for geom, albedo in make(l, w, h, rng):
                 assert 0 < albedo < 1
-                if geom[0] == "box":
-                    _, x, y, zc, pl, pw, ph, yaw = geom
-                    assert yaw == 0
-                    reach = (abs(x) + pl / 2, abs(y) + pw / 2, zc - ph / 2, zc + ph / 2)
-                elif geom[0] == "cyl":
-                    _, x, y, r, z0, z1 = geom
-                    reach = (abs(x) + r, abs(y) + r, z0, z1)
-                else:
-                    _, x, y, z, r = geom
-                    reach = (abs(x) + r, abs(y) + r, z - r, z + r)
+                assert geom[0] != "box" or geom[-1] == 0  # parts are not rotated in the box
+                reach = part_reach(geom)
                 margin = min(l / 2 - reach[0], w / 2 - reach[1], h - reach[3])
                 assert margin >= INSET - 1e-9 and reach[2] >= 0, (cls, geom)

@@ -18,6 +18,7 @@ from pointenet.data.lidar_sim import MIN_POINTS, SIMULATOR_VERSION, simulate_fra
 from pointenet.data.lidar_sim.shapes import INSET, LABEL_CLASSES, SIZE_CLIP, object_parts, sample_size
 from pointenet.data.lidar_sim.street import generate_street
 from pointenet.ops.boxes import points_in_boxes
+from test_lidar_sim import part_reach
 
 #: KITTI-like targets (l, w, h) and their standard deviations.
 TARGETS = {"Car": ((3.9, 1.6, 1.5), (0.4, 0.1, 0.15)),
@@ -61,15 +62,7 @@ def test_extreme_sizes_still_fit_their_parts():
         lo, hi = np.subtract(mean, SIZE_CLIP * np.array(std)), np.add(mean, SIZE_CLIP * np.array(std))
         for l, w, h in itertools.product(*zip(lo, hi)):
             for geom, _ in object_parts(cls, l, w, h, rng):
-                if geom[0] == "box":
-                    _, x, y, zc, pl, pw, ph, _ = geom
-                    reach = (abs(x) + pl / 2, abs(y) + pw / 2, zc - ph / 2, zc + ph / 2)
-                elif geom[0] == "cyl":
-                    _, x, y, r, z0, z1 = geom
-                    reach = (abs(x) + r, abs(y) + r, z0, z1)
-                else:
-                    _, x, y, z, r = geom
-                    reach = (abs(x) + r, abs(y) + r, z - r, z + r)
+                reach = part_reach(geom)
                 margin = min(l / 2 - reach[0], w / 2 - reach[1], h - reach[3])
                 assert margin >= INSET - 1e-9 and reach[2] >= 0, (cls, (l, w, h), geom)
     sizes = np.array([sample_size(rng, "Car") for _ in range(2000)])

@@ -10,7 +10,6 @@ import pytest
 import torch
 import yaml
 
-from pointenet.cli.main import main
 from pointenet.data.lidar_sim import write_simulated_kitti
 from pointenet.models import create_model, load_preset
 from pointenet.models.detector import (MEAN_SIZES, PointSSD, ResidualCoder, centreness, nms_per_class,
@@ -19,6 +18,7 @@ from pointenet.models.detector.single_stage import class_targets, ssd_loss
 from pointenet.nn.dse import focal_loss
 from pointenet.ops.boxes import iou_3d
 from pointenet.tasks import detection as T
+from conftest import run
 
 #: A detector small enough to train in seconds on 512-point frames.
 TINY = dict(
@@ -259,11 +259,6 @@ def test_overfits_one_synthetic_frame():
 
 # ------------------------------------------------------------------------------- command line
 
-
-def run(capsys, *argv):
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_detect_train_predict_eval_end_to_end(capsys, tmp_path):
