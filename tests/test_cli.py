@@ -7,12 +7,8 @@ import pytest
 
 from pointenet.cli.main import main
 from pointenet.data.io import write_pcd
+from conftest import run
 
-
-def run(capsys, *argv):
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.mark.parametrize("preset,params", [("modelnet40", 1162456), ("scanobjectnn", 4702931),
@@ -270,34 +266,40 @@ def test_shipped_modelnet10_predicts_out_of_the_box(capsys, tmp_path):
 # the figure is recomputed here from the same files and weights, so only a change in the
 # evaluation path (reading, resampling, normalisation, the network) can move it; 0.03 is 12 of
 # the 399 shapes.
-SHIPPED_OA_MARGIN = 0.03
+#: The shipped model's OA on the first 20 training shapes of each class must stay above this
+#: (measured: 0.945; it does not memorise its training shapes: label smoothing 0.2, strong
+#: scaling). A broken checkpoint, class order or preprocessing scores far below; chance is 0.1.
+SHIPPED_TRAIN_OA = 0.90
 
 
-def test_shipped_modelnet10_evaluates_its_validation_shapes_near_its_card(capsys, modelnet10):
-    """``eval --model modelnet10 --split val`` on the held-out shapes the model card names (10 %
-    of each class of ``train``, seed 0; never trained on), against the validation OA stored in the
-    checkpoint, the figure ``docs/results.md`` reports."""
+def test_shipped_modelnet10_is_the_card_s_final_model_and_scores_its_training_shapes(capsys, modelnet10,
+                                                                                      tmp_path):
+    """The shipped weights are the model card's final model (every training shape, no validation
+    split, the last of a fixed 25 epochs), and ``eval --model modelnet10`` on 20 shapes of each
+    class of the training tree (read through a ``<class>/test`` tree of links) scores them as a
+    model trained on them does."""
     _shipped_or_skip()
     from pathlib import Path
 
-    from pointenet.data.spec import build_dataset
     from pointenet.engine.checkpoint import open_model
 
     _, ckpt, _ = open_model(None, "modelnet10")
-    card_oa = float(ckpt["best"]["val_oa"])
-    docs = Path(__file__).resolve().parents[1] / "docs"
-    assert f"{card_oa:.3f}" in (docs / "results.md").read_text()
-    val = build_dataset(f"folder:{modelnet10}", "val", 512, seed=0)
-    train = build_dataset(f"folder:{modelnet10}", "train", 512, seed=0)
-    assert not {f for f, _ in val.items} & {f for f, _ in train.items}
-    assert f"seed 0, {len(val)} shapes" in (docs / "model-cards" / "modelnet10.md").read_text()
-    assert int(ckpt["config"]["train"].get("seed", 0)) == 0  # eval carves val with the training seed
-    code, text, err = run(capsys, "eval", "--model", "modelnet10", "--data", f"folder:{modelnet10}", "--split", "val",
+    cfg = ckpt["config"]
+    assert cfg["data"].get("val_fraction") == 0 and ckpt["best"]["epoch"] == cfg["train"]["epochs"] == 25
+    card = (Path(__file__).resolve().parents[1] / "docs" / "model-cards" / "modelnet10.md").read_text()
+    assert "all 3,991 training shapes" in card
+    classes = sorted(d.name for d in modelnet10.iterdir() if d.is_dir())
+    assert list(ckpt["classes"]) == classes
+    for name in classes:
+        (tmp_path / name / "test").mkdir(parents=True)
+        for f in sorted((modelnet10 / name / "train").iterdir())[:20]:
+            (tmp_path / name / "test" / f.name).symlink_to(f)
+    code, text, err = run(capsys, "eval", "--model", "modelnet10", "--data", f"folder:{tmp_path}", "--split", "test",
                           "--json")
     res = json.loads(text)
     assert code == 0, err
-    assert res["samples"] == len(val)
-    assert res["oa"] >= card_oa - SHIPPED_OA_MARGIN, (res["oa"], card_oa)
+    assert res["samples"] == 20 * len(classes)
+    assert res["oa"] >= SHIPPED_TRAIN_OA, res
 
 
 # ------------------------------------------------------------------ a run folder is not overwritten
