@@ -267,7 +267,7 @@ def test_shipped_modelnet10_predicts_out_of_the_box(capsys, tmp_path):
 # evaluation path (reading, resampling, normalisation, the network) can move it; 0.03 is 12 of
 # the 399 shapes.
 #: The shipped model's OA on the first 20 training shapes of each class must stay above this
-#: (measured: 0.945; it does not memorise its training shapes: label smoothing 0.2, strong
+#: (measured: 0.955; it does not memorise its training shapes: label smoothing 0.2, strong
 #: scaling). A broken checkpoint, class order or preprocessing scores far below; chance is 0.1.
 SHIPPED_TRAIN_OA = 0.90
 
