@@ -1,7 +1,7 @@
 """Every parameter of every preset and plug-in mode lives in a module without submodules, so that
 OpenPCDet's ``adam_onecycle`` optimizer (which collects parameters from leaf modules only) trains
 all of them; MAA's alpha / beta sit in a leaf :class:`~pointenet.nn.maa.BranchWeights`, and state
-dicts with the keys directly under the MAA (the shipped weights) still load."""
+dicts with the keys directly under the MAA (checkpoints written before it) still load."""
 
 from importlib import resources
 
@@ -87,10 +87,15 @@ class OldMAA(nn.Module):
 
 
 def shipped_modelnet10() -> dict:
+    """The shipped modelnet10 weights as a checkpoint of the old layout holds them (alpha / beta
+    keys directly under each MAA, listed before its tail), trained values throughout."""
     if "modelnet10" not in shipped_models():
         pytest.skip("no shipped modelnet10 weights in this checkout")
     with resources.as_file(resources.files("pointenet") / "weights" / "modelnet10.pt") as path:
-        return torch.load(path, map_location="cpu", weights_only=False)["model"]
+        sd = torch.load(path, map_location="cpu", weights_only=False)["model"]
+    old = old_layout(create_model(preset="modelnet10"), "linear")
+    old.load_state_dict({k.replace("aggregate.weights.", "aggregate."): v for k, v in sd.items()}, strict=True)
+    return old.state_dict()
 
 
 def old_layout(model: nn.Module, tail: str) -> nn.Module:
