@@ -7,6 +7,7 @@ import csv
 import json
 import math
 import random
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -303,7 +304,9 @@ class Trainer:
         elif self.dist.is_main:  # no validation split (data.val_fraction=0): best.pt is the last epoch
             vals = {f"val_{m}": None for m in self.task.LOG_METRICS}
         vals = broadcast_from_main(vals, self.dist)
-        if vals[self.key] is None or vals[self.key] > self.best[self.key]:
+        if vals[self.key] is None:  # best.pt is written once, from last.pt, when training ends
+            self.best = dict(vals, epoch=self.epoch)
+        elif vals[self.key] > self.best[self.key]:
             self.best = dict(vals, epoch=self.epoch)
             if self.dist.is_main:
                 save_checkpoint(self.out / "best.pt", self.state())
@@ -322,7 +325,10 @@ class Trainer:
         return opts
 
     def finish(self) -> dict[str, Any]:
-        """Evaluate ``best.pt`` on the test split (when the data set has one) and write metrics.json."""
+        """Evaluate ``best.pt`` on the test split (when the data set has one) and write metrics.json;
+        without a validation split ``best.pt`` is a copy of the last epoch's ``last.pt``."""
+        if not len(self.val_set):
+            shutil.copyfile(self.out / "last.pt", self.out / "best.pt")
         best = model_from_checkpoint(load_checkpoint(self.out / "best.pt"), self.out / "best.pt").to(self.device)
         metrics = {"task": self.task_name, "best_epoch": self.best["epoch"], "epochs": self.epoch,
                    **{k: v for k, v in self.best.items() if k != "epoch"},
