@@ -257,3 +257,28 @@ def test_info_reports_detector_parameters(capsys):
     info = json.loads(text)
     assert code == 0 and info["model"] == "pointrcnn" and info["input_shape"] == [1, 4096, 4]
     assert info["params"] > info["params_plugin"] > 0 and info["output_shape"][2] == 7
+
+
+def test_per_class_proposals_keep_the_classes_an_agnostic_top_k_drops():
+    """Hand-made stage-1 output: 6 points score high as Car (far apart, no NMS overlap), 2 points
+    score lower as Pedestrian; with room for 4 proposals, the agnostic rule keeps only cars, the
+    per-class rule keeps 4 cars and both pedestrians, each labelled and scored by its own class."""
+    xyz = torch.tensor([[10.0 * i, 0.0, -1.0] for i in range(8)])
+    logit = torch.full((8, 3), -6.0)
+    logit[:6, 0] = torch.linspace(3.0, 2.0, 6)         # cars, best first
+    logit[6:, 1] = torch.tensor([1.0, 0.5])            # pedestrians, below every car
+    results = {}
+    for mode in ("agnostic", "per_class"):
+        model = tiny(rpn=dict(TINY["rpn"], post_nms_test=4, proposal_nms=mode)).eval()
+        reg = torch.zeros(8, model.coder.code_size)
+        boxes, scores, labels = model.proposals(xyz, logit, reg)
+        results[mode] = (boxes, scores, labels)
+    _, s, lab = results["agnostic"]
+    assert lab.tolist() == [0, 0, 0, 0] and torch.allclose(s, logit[:4, 0].sigmoid())
+    boxes, s, lab = results["per_class"]
+    assert lab.tolist() == [0, 0, 0, 0, 1, 1]
+    assert torch.allclose(s, torch.cat([logit[:4, 0], logit[6:, 1]]).sigmoid())
+    # a pedestrian proposal has the pedestrian's mean size (zero code: the mean size itself)
+    assert torch.allclose(boxes[4:, 3:6], torch.tensor([[0.8, 0.6, 1.73]] * 2), atol=1e-4)
+    with pytest.raises(ValueError, match="proposal_nms"):
+        tiny(rpn=dict(TINY["rpn"], proposal_nms="both"))

@@ -1,4 +1,4 @@
-"""``pointenet detect predict --checkpoint CKPT [--data kitti:ROOT] --out DIR [--bev-png DIR]``.
+"""``pointenet detect predict (--checkpoint CKPT | --model det-sim) [--data kitti:ROOT] --out DIR [--bev-png DIR]``.
 
 Writes one KITTI result file per frame (``DIR/<frame_id>.txt``: 15 label columns plus the score,
 the format ``pointenet.metrics.kitti.evaluate_folder`` and the KITTI devkit read).
@@ -15,7 +15,9 @@ __all__ = ["add_parser", "run", "predict_folder"]
 
 def add_parser(sub) -> None:
     p = sub.add_parser("predict", help="write KITTI-format detections of a trained detector")
-    p.add_argument("--checkpoint", required=True, help="a detection checkpoint (best.pt / last.pt)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="a detection checkpoint (best.pt / last.pt)")
+    src.add_argument("--model", help="a shipped detector, e.g. det-sim")
     p.add_argument("--data", help="data spec, e.g. kitti:/path/to/kitti (default: the checkpoint's own)")
     p.add_argument("--split", default="val",
                    help="train, val, test (ImageSets, else every frame of training/), training or testing "
@@ -31,7 +33,8 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     summary = predict_folder(args.checkpoint, args.data, args.out, split=args.split, bev_dir=args.bev_png,
-                             batch_size=args.batch_size, progress=not args.no_progress, device=args.device)
+                             batch_size=args.batch_size, progress=not args.no_progress, device=args.device,
+                             shipped=args.model)
     if args.json:
         print(json.dumps({k: v for k, v in summary.items() if k != "frame_ids"}))
     else:

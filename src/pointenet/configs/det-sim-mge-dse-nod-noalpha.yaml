@@ -36,6 +36,7 @@ model:
     pre_nms_test: 1024
     post_nms_test: 50
     beta: 1.0          # smooth-L1 beta of the stage-1 box regression
+    proposal_nms: per_class  # top-k and NMS among each class's points (agnostic: PointRCNN's)
   rcnn:
     num_points: 128
     local_dim: 32

@@ -11,27 +11,26 @@ from torch.utils.data import DataLoader
 from ..data.build import build_split
 from ..data.kitti import write_detections
 from ..tasks import detection
-from .checkpoint import check_for_inference, load_checkpoint, model_from_checkpoint
+from .checkpoint import open_model
 from .runtime import select_device
 
 
-def predict_folder(checkpoint: str | Path, data_spec: str | None, out_dir: str | Path, split: str = "val",
+def predict_folder(checkpoint: str | Path | None, data_spec: str | None, out_dir: str | Path, split: str = "val",
                    bev_dir: str | Path | None = None, batch_size: int = 1, progress: bool = False,
-                   device: str = "auto") -> dict[str, Any]:
+                   device: str = "auto", shipped: str | None = None) -> dict[str, Any]:
     """Detect every frame of ``split`` of ``data_spec`` (default: the checkpoint's own data) with a
-    trained checkpoint and write one KITTI result file per frame into ``out_dir``
-    (``<frame_id>.txt``, 16 columns with the score; empty when nothing is detected), and optionally
-    a bird's-eye-view PNG per frame into ``bev_dir``.
+    trained ``checkpoint`` (or the ``shipped`` model of that name, e.g. ``det-sim``) and write one
+    KITTI result file per frame into ``out_dir`` (``<frame_id>.txt``, 16 columns with the score;
+    empty when nothing is detected), and optionally a bird's-eye-view PNG per frame into ``bev_dir``.
 
     Returns ``{"frames", "detections", "out", "frame_ids", "label_dir"}`` (``label_dir``: the
     split's ``label_2`` folder when the data are a labelled KITTI tree, else None; evaluate with
     :func:`pointenet.metrics.kitti.evaluate_folder(label_dir, out, frame_ids)`).
     """
-    ckpt = load_checkpoint(checkpoint)
-    check_for_inference(ckpt, checkpoint)
+    model, ckpt, name = open_model(None if shipped is not None else checkpoint, shipped)
     if ckpt["task"] != "detection":
-        raise ValueError(f"{checkpoint}: not a detection checkpoint (task {ckpt.get('task')!r})")
-    model = model_from_checkpoint(ckpt, checkpoint).to(select_device(device))
+        raise ValueError(f"{name}: not a detection checkpoint (task {ckpt.get('task')!r})")
+    model = model.to(select_device(device))
     ds = build_split(ckpt["config"], split, data_spec)
     loader = DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=detection.collate)
     out_dir = Path(out_dir)

@@ -33,7 +33,12 @@ BOX_CODERS = ("bin", "residual")
 RPN_DEFAULTS = dict(head_dim=128, loc_scope=3.0, loc_bin_size=0.5, num_heading_bin=12, gt_margin=0.2,
                     pre_nms_train=9000, post_nms_train=512, pre_nms_test=9000, post_nms_test=100,
                     nms_train=0.8, nms_test=0.85, focal_alpha=0.25, focal_gamma=2.0, size_weight=3.0,
-                    reg_weight=1.0, beta=1.0)
+                    reg_weight=1.0, beta=1.0, proposal_nms="agnostic")
+#: Stage-1 proposal selection: every point proposes a box of its best scoring class; one top-k and
+#: NMS over all points (``agnostic``, PointRCNN), or a top-k and NMS among the points of each class
+#: (``per_class``: each class keeps up to ``post_nms_*`` proposals, so that the few points of
+#: pedestrians and cyclists are not crowded out by the many of cars).
+PROPOSAL_NMS = ("agnostic", "per_class")
 RCNN_DEFAULTS = dict(pool_margin=1.0, num_points=512, local_dim=128, merge_dim=128, mlps=(128, 256, 512),
                      head_dims=(256, 256), roi_per_image=128, fg_ratio=0.5, reg_fg_thresh=0.55,
                      cls_fg_thresh=0.6, cls_bg_thresh=0.45, gt_jitter=4, depth_norm=70.0, score_thresh=0.1,
@@ -214,6 +219,8 @@ class PointRCNN(PointDetector):
                  rpn: dict | None = None, rcnn: dict | None = None, box_coder: str = "bin",
                  head_norm: str = "bn"):
         _check_plugin(plugin)
+        if (rpn or {}).get("proposal_nms", "agnostic") not in PROPOSAL_NMS:
+            raise ValueError(f"unknown rpn.proposal_nms {rpn['proposal_nms']!r}; choose one of {PROPOSAL_NMS}")
         if box_coder not in BOX_CODERS:
             raise ValueError(f"unknown box_coder {box_coder!r}; choose one of {BOX_CODERS}")
         super().__init__(classes, mean_sizes, in_channels, num_points, plugin)
@@ -243,14 +250,24 @@ class PointRCNN(PointDetector):
     @torch.no_grad()
     def proposals(self, xyz: torch.Tensor, cls: torch.Tensor, reg: torch.Tensor):
         """Stage-1 proposals of one frame: ``xyz [N, 3]``, ``cls [N, K]``, ``reg [N, code]`` ->
-        ``(boxes [P, 7], scores [P], labels [P])`` after top-k and rotated NMS."""
+        ``(boxes [P, 7], scores [P], labels [P])``: each point's box of its best class, top-k and
+        rotated NMS over all points (``rpn.proposal_nms: agnostic``) or within each class
+        (``per_class``)."""
         r, train = self.rpn_cfg, self.training
+        pre, post = r["pre_nms_train" if train else "pre_nms_test"], r["post_nms_train" if train else "post_nms_test"]
+        thresh = r["nms_train" if train else "nms_test"]
         score, label = cls.sigmoid().max(-1)
-        top = score.topk(min(r["pre_nms_train" if train else "pre_nms_test"], len(score))).indices
-        boxes = self._decode(xyz[top].float(), reg[top].float(), label[top])
-        keep = nms_rotated(boxes, score[top].float(), r["nms_train" if train else "nms_test"],
-                           max_out=r["post_nms_train" if train else "post_nms_test"])
-        return boxes[keep], score[top][keep], label[top][keep]
+        if r["proposal_nms"] == "agnostic":
+            groups = [torch.arange(len(score), device=score.device)]
+        else:
+            groups = [torch.nonzero(label == k).squeeze(1) for k in range(cls.shape[1])]
+        out = []
+        for idx in groups:
+            top = idx[score[idx].topk(min(pre, len(idx))).indices]
+            boxes = self._decode(xyz[top].float(), reg[top].float(), label[top])
+            keep = nms_rotated(boxes, score[top].float(), thresh, max_out=post)
+            out.append((boxes[keep], score[top][keep], label[top][keep]))
+        return tuple(torch.cat(t) for t in zip(*out)) if len(out) > 1 else out[0]
 
     def pool(self, points: torch.Tensor, feat: torch.Tensor, seg: torch.Tensor, rois: torch.Tensor,
              generator: torch.Generator | None = None):

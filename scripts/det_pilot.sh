@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# The pilot table of the detector's training options: PointRCNN (`det-sim`) at one fixed pilot
+# budget, the preset's defaults and each option changed alone, then all the kept options together.
+#
+#   usage: scripts/det_pilot.sh [OUT] [CACHE] [SEED] [BUDGET override ...]
+#     OUT     runs folder                       (default runs/pilot)
+#     CACHE   simulated frames, generated once  (default: ~/.cache/pointenet/simulated; "" = default)
+#     SEED    train.seed of every row           (default 0)
+#     BUDGET  overrides given to every row      (default: the pilot budget below)
+#
+# Every row is one run of scripts/table7_ablation.sh in OUT/<row> (so two copies of this script
+# side by side share the rows through its claims; one thread each):
+#
+#   nohup scripts/det_pilot.sh runs/pilot > pilot-a.log 2>&1 &
+#   nohup scripts/det_pilot.sh runs/pilot > pilot-b.log 2>&1 &
+#   python scripts/det_pilot_report.py runs/pilot
+set -euo pipefail
+OUT=${1:-runs/pilot}
+CACHE=${2:-}
+CACHE=${CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/pointenet/simulated}
+SEED=${3:-0}
+shift $(( $# < 3 ? $# : 3 ))
+BUDGET=("$@")
+if [ ${#BUDGET[@]} -eq 0 ]; then
+  BUDGET=(train.epochs=2 data.train_size=1000 data.val_size=100 data.test_size=300)
+fi
+STEP="train.schedule_per=step train.warmup_epochs=0.5"
+# row name | overrides (space separated); "defaults" is the preset as shipped
+ROWS=(
+  "defaults|"
+  "agnostic-proposals|model.rpn.proposal_nms=agnostic"
+  "step-warmup|$STEP"
+  "clip10|train.grad_clip=10"
+  "beta-1-9|model.rpn.beta=0.111"
+  "residual|model.box_coder=residual"
+  "head-norm-none|model.head_norm=none"
+  "stratified|data.sampling=stratified"
+  "all|$STEP train.grad_clip=10 model.rpn.beta=0.111 data.sampling=stratified"
+)
+here="$(cd "$(dirname "$0")" && pwd)"
+status=0
+for row in "${ROWS[@]}"; do
+  name=${row%%|*}; read -r -a extra <<< "${row#*|}"
+  "$here/table7_ablation.sh" "$OUT/$name" "$CACHE" "$SEED" det-sim "${BUDGET[@]}" "${extra[@]}" || status=1
+done
+exit $status
