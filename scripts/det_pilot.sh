@@ -30,11 +30,11 @@ ROWS=(
   "defaults|"
   "agnostic-proposals|model.rpn.proposal_nms=agnostic"
   "step-warmup|$STEP"
-  "clip10|train.grad_clip=10"
+  "stratified|data.sampling=stratified"
   "beta-1-9|model.rpn.beta=0.111"
   "residual|model.box_coder=residual"
   "head-norm-none|model.head_norm=none"
-  "stratified|data.sampling=stratified"
+  "clip10|train.grad_clip=10"
   "all|$STEP train.grad_clip=10 model.rpn.beta=0.111 data.sampling=stratified"
 )
 here="$(cd "$(dirname "$0")" && pwd)"

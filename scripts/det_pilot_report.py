@@ -20,7 +20,8 @@ table7 = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(table7)
 
 #: The rows of scripts/det_pilot.sh, in its order.
-ROWS = ("defaults", "agnostic-proposals", "step-warmup", "clip10", "beta-1-9", "residual", "head-norm-none", "stratified", "all")
+ROWS = ("defaults", "agnostic-proposals", "step-warmup", "stratified", "beta-1-9", "residual", "head-norm-none", "clip10",
+        "all")
 COLUMNS = tuple(k for k, _ in table7.AP_COLUMNS)
 
 
