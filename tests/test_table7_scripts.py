@@ -15,6 +15,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -313,3 +314,47 @@ def test_pilot_report_differences_to_the_defaults_row_by_hand(tmp_path):
     # seconds per frame: median epoch 20 s over 21 // 2 * 2 = 20 frames
     assert clip[11].rstrip(" |") == "1.000"
     assert "not finished" in lines[-1]
+
+
+def test_det_recall_of_an_oracle_detector_is_one(tmp_path):
+    """A 'detector' that returns each frame's ground truth (label -1 types left out) finds every
+    object: detection recall 1; with proposals that are the boxes shifted by 1 m (IoU < 0.5 for
+    every class), proposal recall 0."""
+    from pointenet.data.scenes import SimulatedScenes
+    from pointenet.tasks.detection import gt_labels
+
+    rec = _script("det_recall")
+    ds = SimulatedScenes("test", 2, 4096, cache=str(tmp_path))
+    classes = ["Car", "Pedestrian", "Cyclist"]
+    truth = [ds[i] for i in range(2)]
+
+    class Oracle(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.classes, self.i = classes, 0
+
+        def _frame(self):
+            f = truth[self.i]
+            lab = gt_labels(f["gt_names"], classes)
+            return torch.as_tensor(f["gt_boxes"]).float()[lab >= 0], lab[lab >= 0]
+
+        def forward(self, pts):
+            boxes, lab = self._frame()
+            self.i += 1
+            return [{"boxes": boxes, "labels": lab, "scores": torch.ones(len(lab))}]
+
+        def _stage1(self, pts):
+            return None, None, torch.zeros(1, 1, 3), torch.zeros(1, 1, 8)
+
+        def proposals(self, xyz, cls, reg):
+            self.i -= 1
+            boxes, lab = self._frame()
+            self.i += 1
+            return boxes + torch.tensor([2.0, 0, 0, 0, 0, 0, 0]), torch.ones(len(lab)), lab
+
+    res = rec.recall(Oracle(), ds, frames=2)
+    assert res["frames"] == 2
+    found = {c: s for c, s in res["classes"].items() if s["objects"]}
+    assert "Car" in found
+    for s in found.values():
+        assert s["detection_recall"] == 1.0 and s["proposal_recall"] == 0.0 and s["median_points"] >= 5

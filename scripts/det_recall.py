@@ -1,0 +1,98 @@
+"""Where a detector loses objects: per class, the recall of its stage-1 proposals and of its final
+detections on test frames.
+
+    python scripts/det_recall.py CHECKPOINT [--frames 30] [--iou 0.5] [--min-points 5] [--json]
+
+For every ground-truth box of a detected class with at least ``--min-points`` of the frame's
+sampled points inside it: whether a stage-1 proposal of its class (PointRCNN only) and whether a
+final detection of its class overlaps it with 3D IoU >= ``--iou``; also the median number of
+points on those objects and the proposals per frame of each class. Frames: the checkpoint's own
+test split (``data`` section of its config), the first ``--frames`` of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+
+import torch
+
+
+def recall(model, ds, frames: int = 30, iou_min: float = 0.5, min_points: int = 5) -> dict:
+    """Per-class recall of ``model`` (eval mode; PointRCNN's ``_stage1`` / ``proposals`` when it
+    has them) on the first ``frames`` frames of the scenes data set ``ds``."""
+    from pointenet.ops.boxes import iou_3d, points_in_boxes_index
+    from pointenet.tasks.detection import collate, gt_labels
+
+    classes = list(model.classes)
+    two_stage = hasattr(model, "proposals")
+    stats = {c: {"objects": 0, "points": [], "proposal_recall": 0, "detection_recall": 0, "proposals": 0}
+             for c in classes}
+
+    def hit(gt_box, boxes, labels, k) -> bool:
+        return bool(len(boxes)) and bool(((iou_3d(gt_box[None], boxes)[0] >= iou_min) & (labels == k)).any())
+
+    n = min(frames, len(ds))
+    for i in range(n):
+        batch = collate([ds[i]])
+        pts, gt = batch["points"], batch["gt_boxes"][0].float()
+        labels = gt_labels(batch["gt_names"][0], classes)
+        with torch.no_grad():
+            det = model(pts)[0]
+            if two_stage:
+                _, _, cls, reg = model._stage1(pts)
+                prop, _, plab = model.proposals(pts[0, :, :3], cls[0], reg[0])
+        inside = points_in_boxes_index(pts[0, :, :3], gt) if len(gt) else None
+        for k, c in enumerate(classes):
+            if two_stage:
+                stats[c]["proposals"] += int((plab == k).sum())
+        for j in range(len(gt)):
+            k = int(labels[j])
+            count = int((inside == j).sum())
+            if k < 0 or count < min_points:
+                continue
+            s = stats[classes[k]]
+            s["objects"] += 1
+            s["points"].append(count)
+            if two_stage:
+                s["proposal_recall"] += hit(gt[j], prop, plab, k)
+            s["detection_recall"] += hit(gt[j], det["boxes"], det["labels"], k)
+    out = {}
+    for c, s in stats.items():
+        m = max(s["objects"], 1)
+        out[c] = {"objects": s["objects"], "median_points": statistics.median(s["points"]) if s["points"] else 0,
+                  "proposal_recall": s["proposal_recall"] / m if two_stage else None,
+                  "detection_recall": s["detection_recall"] / m,
+                  "proposals_per_frame": s["proposals"] / n if two_stage else None}
+    return {"frames": n, "iou": iou_min, "min_points": min_points, "classes": out}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint")
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--iou", type=float, default=0.5)
+    p.add_argument("--min-points", type=int, default=5)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    from pointenet.data.build import build_split
+    from pointenet.engine.checkpoint import open_model
+
+    model, ckpt, _ = open_model(a.checkpoint)
+    res = recall(model, build_split(ckpt["config"], "test", None), a.frames, a.iou, a.min_points)
+    if a.json:
+        print(json.dumps(res))
+        return 0
+    print(f"{res['frames']} test frames, 3D IoU >= {res['iou']}, objects with >= {res['min_points']} points\n")
+    print("| class | objects | median points | proposal recall | detection recall | proposals / frame |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    fmt = lambda v, f: "–" if v is None else f.format(v)  # noqa: E731
+    for c, s in res["classes"].items():
+        print(f"| {c} | {s['objects']} | {s['median_points']:.0f} | {fmt(s['proposal_recall'], '{:.2f}')} | "
+              f"{s['detection_recall']:.2f} | {fmt(s['proposals_per_frame'], '{:.1f}')} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
