@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The pilot table of the detector's training options: PointRCNN (`det-sim`) at one fixed pilot
-# budget, the preset's defaults and each option changed alone, then all the kept options together.
+# budget, PointRCNN's rules (row "base") and each option changed alone, then the options of
+# the det-sim presets together (row "all").
 #
 #   usage: scripts/det_pilot.sh [OUT] [CACHE] [SEED] [BUDGET override ...]
 #     OUT     runs folder                       (default runs/pilot)
@@ -24,10 +25,14 @@ BUDGET=("$@")
 if [ ${#BUDGET[@]} -eq 0 ]; then
   BUDGET=(train.epochs=2 data.train_size=1000 data.val_size=100 data.test_size=300)
 fi
+# Every row starts from BASE, PointRCNN's rules (the det-sim presets' values before the pilot), and
+# changes what its name says; the last row changes them all to the det-sim presets' values now.
+BASE="train.schedule_per=epoch train.warmup_epochs=0 train.grad_clip=null model.rpn.beta=1.0"
+BASE="$BASE model.box_coder=bin model.head_norm=bn model.rpn.proposal_nms=per_class data.sampling=far"
 STEP="train.schedule_per=step train.warmup_epochs=0.5"
-# row name | overrides (space separated); "defaults" is the preset as shipped
+# row name | overrides after BASE (space separated)
 ROWS=(
-  "defaults|"
+  "base|"
   "agnostic-proposals|model.rpn.proposal_nms=agnostic"
   "step-warmup|$STEP"
   "stratified|data.sampling=stratified"
@@ -40,7 +45,7 @@ ROWS=(
 here="$(cd "$(dirname "$0")" && pwd)"
 status=0
 for row in "${ROWS[@]}"; do
-  name=${row%%|*}; read -r -a extra <<< "${row#*|}"
+  name=${row%%|*}; read -r -a extra <<< "$BASE ${row#*|}"
   "$here/table7_ablation.sh" "$OUT/$name" "$CACHE" "$SEED" det-sim "${BUDGET[@]}" "${extra[@]}" || status=1
 done
 exit $status

@@ -5,7 +5,7 @@
 OUT (default runs/pilot) holds one folder per row, ``OUT/<row>/det-sim-s<seed>`` (the layout of
 scripts/table7_ablation.sh). Per row and seed: test-split 3D AP_R40 (percent) of Car easy /
 moderate / hard, Pedestrian and Cyclist moderate, their mean, the difference of Car moderate and
-of the mean to the ``defaults`` row of the same seed, the validation mean moderate AP per epoch
+of the mean to the ``base`` row of the same seed, the validation mean moderate AP per epoch
 (``log.csv``) and seconds per training frame. Unfinished rows are listed at the end.
 """
 
@@ -20,7 +20,7 @@ table7 = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(table7)
 
 #: The rows of scripts/det_pilot.sh, in its order.
-ROWS = ("defaults", "agnostic-proposals", "step-warmup", "stratified", "beta-1-9", "residual", "head-norm-none", "clip10",
+ROWS = ("base", "agnostic-proposals", "step-warmup", "stratified", "beta-1-9", "residual", "head-norm-none", "clip10",
         "all")
 COLUMNS = tuple(k for k, _ in table7.AP_COLUMNS)
 
@@ -51,13 +51,13 @@ def report(root: Path) -> str:
     lines = ["| row | seed | " + " | ".join(titles[k] for k in COLUMNS)
              + " | Δ Car mod. | Δ mean mod. | val mean mod. per epoch | s / frame |",
              "| --- | ---: | " + " | ".join("---:" for _ in COLUMNS) + " | ---: | ---: | --- | ---: |"]
-    base = done.get("defaults", {})
+    base = done.get("base", {})
     for row in order:
         for seed, run in sorted(done[row].items()):
             m = run["metrics"]
             ap = [m.get(f"test_{k}") for k in COLUMNS]
             b = base.get(seed, {}).get("metrics", {})
-            delta = [f"{m[f'test_{k}'] - b[f'test_{k}']:+.2f}" if row != "defaults" and f"test_{k}" in b
+            delta = [f"{m[f'test_{k}'] - b[f'test_{k}']:+.2f}" if row != "base" and f"test_{k}" in b
                      and f"test_{k}" in m else "–" for k in ("car_3d_moderate", "mean_3d_moderate")]
             spf = run["s_per_frame"]
             lines.append(f"| {row} | {seed} | " + " | ".join("–" if v is None else f"{v:.2f}" for v in ap)

@@ -296,21 +296,21 @@ def test_single_stage_control_presets_mirror_the_pointrcnn_ones():
 # ------------------------------------------------------------------- the pilot table
 
 
-def test_pilot_report_differences_to_the_defaults_row_by_hand(tmp_path):
+def test_pilot_report_differences_to_the_base_row_by_hand(tmp_path):
     pilot = _script("det_pilot_report")
-    _write_run(tmp_path / "defaults", "det-sim", 0, 30.0)
+    _write_run(tmp_path / "base", "det-sim", 0, 30.0)
     _write_run(tmp_path / "clip10", "det-sim", 0, 34.0, seconds=(40.0, 20.0, 14.0))
     _write_run(tmp_path / "residual", "det-sim", 0, 0.0, finished=False)
     done, notes = pilot.collect(tmp_path)
-    assert sorted(done) == ["clip10", "defaults"] and done["clip10"][0]["seed"] == 0
+    assert sorted(done) == ["base", "clip10"] and done["clip10"][0]["seed"] == 0
     assert any(n.startswith("residual:") and "not finished" in n for n in notes)
     lines = pilot.report(tmp_path).splitlines()
     rows = {ln.split(" | ")[0].lstrip("| "): ln.split(" | ") for ln in lines[2:] if ln.startswith("| ")}
-    assert list(rows) == ["defaults", "clip10"]        # the script's order, not the folder's
+    assert list(rows) == ["base", "clip10"]        # the script's order, not the folder's
     clip = rows["clip10"]
-    # Car mod. 34 (defaults 30): +4.00; mean mod. (34 + 17 + 8.5) / 3 - (30 + 15 + 7.5) / 3 = 7/3
+    # Car mod. 34 (base 30): +4.00; mean mod. (34 + 17 + 8.5) / 3 - (30 + 15 + 7.5) / 3 = 7/3
     assert clip[3] == "34.00" and clip[8] == "+4.00" and clip[9] == "+2.33"
-    assert rows["defaults"][8] == "–"
+    assert rows["base"][8] == "–"
     # seconds per frame: median epoch 20 s over 21 // 2 * 2 = 20 frames
     assert clip[11].rstrip(" |") == "1.000"
     assert "not finished" in lines[-1]

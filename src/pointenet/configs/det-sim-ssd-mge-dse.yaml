@@ -33,20 +33,23 @@ model:
 data:
   spec: simulated
   num_points: 4096
-  train_size: 240
-  val_size: 40
-  test_size: 100
+  train_size: 1000
+  val_size: 100
+  test_size: 300
   frame_seed: 0
-  sampling: far        # points kept per frame: far (PointRCNN), random or stratified
+  sampling: stratified # points kept per frame: stratified (by range, no density cliff), far (PointRCNN) or random
   cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
 train:
-  epochs: 3
+  epochs: 8
   batch_size: 2
   optimizer: adamw
   lr: 0.003
   min_lr: 0.0001
   weight_decay: 0.01
   scheduler: cosine
+  schedule_per: step   # the cosine stepped every step, after a linear warm-up
+  warmup_epochs: 0.5
+  grad_clip: 10.0      # global gradient-norm clip (OpenPCDet's PointRCNN)
   augment: [flip, rotate, scale]
   rotate_range: 0.785
   scale_range: [0.95, 1.05]
