@@ -97,6 +97,7 @@ nav:
   - Detection results: detection-results.md
   - Model cards:
       - modelnet10: model-cards/modelnet10.md
+      - det-sim: model-cards/det-sim.md
   - Paper notes: paper-notes.md
   - API reference:
       - pointenet.ops: api/ops.md
