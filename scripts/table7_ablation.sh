@@ -7,8 +7,8 @@
 #     CACHE    simulated frames, generated once     (default OUT/cache; "" = default)
 #     SEEDS    train.seed values, space separated   (default "0 1 2")
 #     PRESETS  space separated preset names         (default: the rows below; "" = default)
-#     EXTRA    key=value overrides given to every run, e.g. the converged budget
-#              train.epochs=10 data.train_size=1000 data.test_size=300
+#     EXTRA    key=value overrides given to every run, e.g. train.epochs=10 (the presets'
+#              defaults are the benchmark: 1,000 / 100 / 300 frames, 8 epochs)
 #
 # Default rows, the cheaper single-stage detector (point-ssd) first:
 #   det-sim-ssd                       PointSSD alone
@@ -32,10 +32,8 @@
 # the run is done or the copy is interrupted (Ctrl-C, kill). Each copy trains one run at a time on
 # one thread (OMP_NUM_THREADS=1), so two copies use two cores:
 #
-#   nohup scripts/table7_ablation.sh runs/table7 "" "0 1 2" "" train.epochs=10 data.train_size=1000 \
-#     data.test_size=300 > table7-a.log 2>&1 &
-#   nohup scripts/table7_ablation.sh runs/table7 "" "0 1 2" "" train.epochs=10 data.train_size=1000 \
-#     data.test_size=300 > table7-b.log 2>&1 &
+#   nohup scripts/table7_ablation.sh runs/table7 "" "0 1 2" > table7-a.log 2>&1 &
+#   nohup scripts/table7_ablation.sh runs/table7 "" "0 1 2" > table7-b.log 2>&1 &
 #
 # Give every copy the same SEEDS, PRESETS and EXTRA. The simulated frames are generated in the first
 # epochs and stored in CACHE (written atomically): copies started together may both simulate a
