@@ -27,7 +27,7 @@ def predict_folder(checkpoint: str | Path | None, data_spec: str | None, out_dir
     split's ``label_2`` folder when the data are a labelled KITTI tree, else None; evaluate with
     :func:`pointenet.metrics.kitti.evaluate_folder(label_dir, out, frame_ids)`).
     """
-    model, ckpt, name = open_model(None if shipped is not None else checkpoint, shipped)
+    model, ckpt, name = open_model(checkpoint, shipped)
     if ckpt["task"] != "detection":
         raise ValueError(f"{name}: not a detection checkpoint (task {ckpt.get('task')!r})")
     model = model.to(select_device(device))

@@ -219,12 +219,12 @@ class PointRCNN(PointDetector):
                  rpn: dict | None = None, rcnn: dict | None = None, box_coder: str = "bin",
                  head_norm: str = "bn"):
         _check_plugin(plugin)
-        if (rpn or {}).get("proposal_nms", "agnostic") not in PROPOSAL_NMS:
-            raise ValueError(f"unknown rpn.proposal_nms {rpn['proposal_nms']!r}; choose one of {PROPOSAL_NMS}")
         if box_coder not in BOX_CODERS:
             raise ValueError(f"unknown box_coder {box_coder!r}; choose one of {BOX_CODERS}")
         super().__init__(classes, mean_sizes, in_channels, num_points, plugin)
         self.rpn_cfg, self.rcnn_cfg = _merged(RPN_DEFAULTS, rpn, "rpn"), _merged(RCNN_DEFAULTS, rcnn, "rcnn")
+        if self.rpn_cfg["proposal_nms"] not in PROPOSAL_NMS:
+            raise ValueError(f"unknown rpn.proposal_nms {self.rpn_cfg['proposal_nms']!r}; choose one of {PROPOSAL_NMS}")
         self._build_features(backbone, plugin, plugin_size, plugin_args, plugin_weight)
         feat = self.feature_dim
         r = self.rpn_cfg
