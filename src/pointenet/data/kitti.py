@@ -218,7 +218,7 @@ class Calibration:
         lidar_to_rect = np.eye(4)
         lidar_to_rect[:3] = R0 @ V2C
         with np.errstate(all="ignore"):
-            scale = max(1.0, float(np.abs(lidar_to_rect).max()))
+            scale = max(np.float64(1.0), np.abs(lidar_to_rect).max())   # numpy: overflow gives inf
             det = float(np.linalg.det(lidar_to_rect[:3, :3]))
             ok = np.isfinite(lidar_to_rect).all() and abs(det) > 1e-6 * scale ** 3
             inverse = np.linalg.inv(lidar_to_rect) if ok else None
