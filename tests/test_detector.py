@@ -255,7 +255,7 @@ def test_detect_train_predict_evaluate_end_to_end(capsys, tmp_path):
 def test_info_reports_detector_parameters(capsys):
     code, text, _ = run(capsys, "info", "det-sim-mge-dse", "--json")
     info = json.loads(text)
-    assert code == 0 and info["model"] == "pointrcnn" and info["input_shape"] == [1, 4096, 4]
+    assert code == 0 and info["model"] == "pointrcnn" and info["input_shape"] == [1, 8192, 4]
     assert info["params"] > info["params_plugin"] > 0 and info["output_shape"][2] == 7
 
 

@@ -1,7 +1,9 @@
 """The single-stage detector (PointSSD): centre-ness against hand-computed cases, the soft focal
 loss, the residual box code, per-class NMS, the classification targets (the centre-ness of each
 foreground point's vote), the output contract with and without the plug-in, the presets, overfitting
-one synthetic frame, and ``pointenet detect train / predict / eval`` end to end."""
+one synthetic frame, and ``pointenet detect train / predict / eval`` end to end; the vote-centred
+aggregation (``head.aggregate: vote``): the vote loss by hand, grouping at given centres against a
+brute-force loop, the candidates and their voted centres, its output contract and overfitting."""
 
 import json
 import math
@@ -14,7 +16,8 @@ from pointenet.data.lidar_sim import write_simulated_kitti
 from pointenet.models import create_model, load_preset
 from pointenet.models.detector import (MEAN_SIZES, PointSSD, ResidualCoder, centreness, nms_per_class,
                                        point_boxes, soft_focal_loss)
-from pointenet.models.detector.single_stage import class_targets, ssd_loss
+from pointenet.models.detector.backbone import SetAbstraction
+from pointenet.models.detector.single_stage import class_targets, ssd_loss, vote_loss
 from pointenet.nn.dse import focal_loss
 from pointenet.ops.boxes import iou_3d
 from pointenet.tasks import detection as T
@@ -253,6 +256,120 @@ def test_overfits_one_synthetic_frame():
     top = slice(0, 3)
     iou = iou_3d(det["boxes"][top], boxes[0][:3])
     same = det["labels"][top, None] == labels[0][None, :3]
+    best = torch.where(same, iou, torch.zeros_like(iou)).max(0).values
+    assert (best > 0.5).all(), best
+
+
+# ---------------------------------------------------------------- vote-centred aggregation
+
+VOTE = dict(aggregate="vote", candidates=24, vote_radii=(1.0, 2.0), vote_nsamples=(8, 16),
+            vote_mlps=((32,), (32,)))
+
+
+def tiny_vote(**kw) -> PointSSD:
+    return tiny(head=dict(TINY["head"], **VOTE), **kw)
+
+
+def test_vote_loss_against_hand_computed_offsets():
+    """Two foreground points (errors 1.0 / 0.05 m in x, 0 elsewhere), one background and one ignored
+    point whose votes are wild: smooth-L1 with beta 0.1 is ``|e| - 0.05`` above beta and
+    ``e^2 / 0.2`` below, summed over xyz, mean over the two."""
+    boxes = [torch.tensor([[5.0, 1.0, -0.5, 4.0, 2.0, 2.0, 0.4], [9.0, -2.0, -0.6, 0.8, 0.6, 1.7, 0.0]])]
+    xyz = torch.tensor([[[4.0, 1.5, -0.2], [9.1, -2.2, -0.1], [30.0, 0.0, 0.0], [9.0, -2.0, -0.6]]])
+    truth = torch.stack([boxes[0][0, :3] - xyz[0, 0], boxes[0][1, :3] - xyz[0, 1]])
+    votes = torch.full((1, 4, 3), 50.0)
+    votes[0, :2] = truth + torch.tensor([[1.0, 0.0, 0.0], [0.05, 0.0, 0.0]])
+    fg, pbox = torch.tensor([[1, 1, 0, -1]]), torch.tensor([[0, 1, -1, 1]])
+    want = ((1.0 - 0.05) + 0.05 ** 2 / 0.2) / 2
+    assert float(vote_loss(votes, xyz, fg, pbox, boxes, 0.1)) == pytest.approx(want, rel=1e-5)
+    assert float(vote_loss(votes, xyz, torch.zeros_like(fg), pbox, boxes, 0.1)) == 0.0
+
+
+def test_grouping_at_given_centres_against_a_brute_force_loop():
+    """``SetAbstraction.group`` at centres that are not points: per centre the ``k`` nearest points,
+    those beyond the radius replaced by the nearest, offsets over the radius beside the features,
+    the scale's MLP, max over the group; scales concatenated."""
+    g = torch.Generator().manual_seed(3)
+    torch.manual_seed(3)
+    layer = SetAbstraction(5, 4, (0.8, 2.0), (4, 8), ((16,), (8, 12))).eval()
+    xyz, feat = torch.rand(2, 60, 3, generator=g) * 4, torch.randn(2, 60, 5, generator=g)
+    centres = torch.rand(2, 4, 3, generator=g) * 4
+    with torch.no_grad():
+        got = layer.group(xyz, feat, centres)
+        want = torch.zeros(2, 4, 28)
+        for b in range(2):
+            for s in range(4):
+                d = (xyz[b] - centres[b, s]).norm(dim=1)
+                order = torch.argsort(d)
+                cols = []
+                for r, k, mlp in zip(layer.radii, layer.nsamples, layer.mlps):
+                    nbr = order[:k].clone()
+                    nbr[d[nbr] > r] = order[0]
+                    x = torch.cat([(xyz[b, nbr] - centres[b, s]) / r, feat[b, nbr]], 1)
+                    cols.append(mlp(x).max(0).values)
+                want[b, s] = torch.cat(cols)
+    assert got.shape == (2, 4, 28) and torch.allclose(got, want, atol=1e-5)
+    fps_centres, fps_feat = layer(xyz, feat)                 # forward = FPS centres, then group
+    assert torch.allclose(fps_feat, layer.group(xyz, feat, fps_centres))
+
+
+def test_candidates_are_each_class_s_best_points_moved_by_their_votes():
+    """Per-point class scores and votes set through forward hooks (random scores, no ties; vote =
+    a fixed offset): the candidates are the 24 best points of Car, then of Pedestrian, then of
+    Cyclist, the box origins those points plus the offset, and the class / box heads read the
+    features grouped there."""
+    model = tiny_vote().eval()
+    pts = synthetic_frame(0)[0]
+    shift = torch.tensor([0.3, -0.2, 0.1])
+    scores = torch.randn(1, 512, 3, generator=torch.Generator().manual_seed(4))
+    model.seg_head.register_forward_hook(lambda m, i, o: scores.clone())
+    model.vote_head.register_forward_hook(lambda m, i, o: shift.expand(*o.shape[:2], 3).clone())
+    with torch.no_grad():
+        h = model.head(pts)
+        want = torch.cat([torch.argsort(scores[0, :, k], descending=True)[:24] for k in range(3)])
+        assert h["index"][0].tolist() == want.tolist()
+        assert torch.allclose(h["xyz"][0], pts[0, want, :3] + shift)
+        agg = model.aggregation.group(pts[..., :3], h["feat"], pts[:, want, :3] + shift)
+        assert torch.allclose(h["cls"], model.cls_head(agg), atol=1e-5)
+        assert torch.allclose(h["reg"], model.reg_head(agg), atol=1e-5)
+    dets = model(pts)[0]
+    assert len(dets["scores"]) <= 72 and dets["seg_scores"].shape == (512,)
+
+
+def test_vote_output_contract_and_gradients():
+    model = tiny_vote()
+    a, b = synthetic_frame(0), synthetic_frame(1, ignored=False)
+    points = torch.cat([a[0], b[0]])
+    assert model.cls_head[0].linear.in_features == model.aggregation.out_dim == 64
+    assert model.seg_head[0].linear.in_features == model.feature_dim == model.vote_head[0].linear.in_features
+    out = model.train()(points, a[1] + b[1], a[2] + b[2])
+    terms = ("ssd_cls", "ssd_reg", "ssd_corner", "ssd_seg", "ssd_vote", "plugin")
+    assert torch.allclose(out["loss"], sum(out[k] for k in terms))
+    assert all(float(out[k].detach()) > 0 for k in terms[:5])
+    out["loss"].backward()
+    for part in (model.seg_head, model.vote_head, model.aggregation, model.cls_head, model.reg_head, model.backbone):
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in part.parameters()), part
+    with pytest.raises(ValueError, match="aggregate"):
+        tiny(head=dict(aggregate="voted"))
+
+
+def test_vote_aggregation_overfits_one_synthetic_frame():
+    """As ``test_overfits_one_synthetic_frame`` with the vote-centred heads: the three best
+    detections are the three objects, each with its class and a 3D IoU above 0.5."""
+    model = tiny_vote()
+    pts, boxes, labels = synthetic_frame(0)
+    opt = torch.optim.Adam(model.parameters(), lr=0.01)
+    losses = []
+    for _ in range(200):
+        out = model.train()(pts, boxes, labels)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        losses.append(float(out["loss"].detach()))
+    assert sum(losses[-10:]) / 10 < 0.1 * sum(losses[:3]) / 3
+    det = model.eval()(pts)[0]
+    iou = iou_3d(det["boxes"][:3], boxes[0][:3])
+    same = det["labels"][:3, None] == labels[0][None, :3]
     best = torch.where(same, iou, torch.zeros_like(iou)).max(0).values
     assert (best > 0.5).all(), best
 

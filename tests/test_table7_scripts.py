@@ -2,7 +2,8 @@
 difference to the detector alone, 95 % Student-t interval, seconds per training frame) against
 numbers computed by hand on a fake runs folder shaped as the trainer writes it;
 scripts/table7_ablation.sh's claims (two copies share the work, each run trained once);
-scripts/det_frame_cost.py's table for two presets at one step."""
+scripts/det_frame_cost.py's table for two presets at one step; scripts/det_recall.py and
+scripts/det_inference_sweep.py on oracle detectors."""
 
 from __future__ import annotations
 
@@ -265,7 +266,7 @@ def test_frame_cost_table_of_two_presets(tmp_path, capsys):
     ssd = by["det-sim-ssd"]
     assert ssd["alone"] == "det-sim-ssd" and ssd["train_ratio_alone"] == 1.0
     assert ssd["train_ratio"] == pytest.approx(ssd["train_s_per_frame"] / by["det-sim"]["train_s_per_frame"])
-    assert ssd["params"] == 429_515 and by["det-sim"]["params"] == 480_087  # the presets' own models
+    assert ssd["params"] == 497_105 and by["det-sim"]["params"] == 480_087  # the presets' own models
 
 
 # ------------------------------------------------------- the single-stage control presets
@@ -358,3 +359,51 @@ def test_det_recall_of_an_oracle_detector_is_one(tmp_path):
     assert "Car" in found
     for s in found.values():
         assert s["detection_recall"] == 1.0 and s["proposal_recall"] == 0.0 and s["median_points"] >= 5
+
+
+def test_det_inference_sweep_sets_and_restores_options_of_an_oracle_detector(tmp_path):
+    """A 'detector' that returns each frame's ground truth, capped at its ``rcnn.max_detections``:
+    its own options score what ``evaluate`` gives it directly (above 0; below 100 on two frames,
+    where the devkit's 40 recall points outnumber the objects), the row ``rcnn.max_detections=0``
+    scores 0, and the model's options are restored after the sweep; malformed rows are refused."""
+    from torch.utils.data import DataLoader
+
+    from pointenet.data.scenes import SimulatedScenes
+    from pointenet.tasks import detection as T
+    from pointenet.tasks.detection import gt_labels
+
+    sw = _script("det_inference_sweep")
+    assert sw.parse_row("rpn.nms_test=0.7, rcnn.max_detections=100") == {
+        "rpn": {"nms_test": 0.7}, "rcnn": {"max_detections": 100}}
+    for bad in ("nms_test=0.7", "rpn.nms_test", "stage.nms=1"):
+        with pytest.raises(SystemExit):
+            sw.parse_row(bad)
+    ds = SimulatedScenes("test", 2, 4096, cache=str(tmp_path))
+    classes = ["Car", "Pedestrian", "Cyclist"]
+    truth = [ds[i] for i in range(2)]
+
+    class Oracle(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.classes, self.rpn_cfg, self.rcnn_cfg = classes, {"gt_margin": 0.2}, {"max_detections": 100}
+
+        def forward(self, pts):
+            out = []
+            for j in range(len(pts)):
+                f = truth[j]
+                lab = gt_labels(f["gt_names"], classes)
+                k = self.rcnn_cfg["max_detections"]
+                out.append({"boxes": torch.as_tensor(f["gt_boxes"]).float()[lab >= 0][:k], "labels": lab[lab >= 0][:k],
+                            "scores": torch.ones(int((lab >= 0).sum()))[:k], "seg_scores": torch.zeros(pts.shape[1])})
+            return out
+
+    model = Oracle()
+    res = sw.sweep(model, ds, [{}, {"rcnn": {"max_detections": 0}}])
+    direct = T.evaluate(model, DataLoader(ds, batch_size=2, collate_fn=T.collate), ds)
+    assert res[0]["car_3d_moderate"] == pytest.approx(direct["car_3d_moderate"]) and direct["car_3d_moderate"] > 0
+    assert res[1]["car_3d_moderate"] == 0.0 and res[1]["mean_3d_moderate"] == 0.0
+    assert res[1]["set"] == {"rcnn": {"max_detections": 0}} and model.rcnn_cfg == {"max_detections": 100}
+    with pytest.raises(SystemExit, match="unknown rcnn"):
+        sw.apply_row(model, {"rcnn": {"nms": 0.1}})
+    with pytest.raises(SystemExit, match="no 'head'"):
+        sw.apply_row(model, {"head": {"pre_nms": 10}})

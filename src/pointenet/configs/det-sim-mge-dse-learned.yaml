@@ -6,14 +6,14 @@
 # docs/paper-notes.md, "d learned from the task"); the distance bins' floor d_min is 0.5 instead of
 # 0.25 (PointeNetPlugin's default for this target), so d~ in [0.25, 1] with mean 0.5. Same layers
 # and parameter count as det-sim-mge-dse.
-# Everything else is det-sim-mge-dse.yaml's. Benchmark: 4,096 points per frame (camera field of
+# Everything else is det-sim-mge-dse.yaml's. Benchmark: 8,192 points per frame (camera field of
 # view), simulated KITTI-like frames (pointenet.data.lidar_sim), train / val / test frames from
 # disjoint seeds; see docs/detection-results.md.
 model:
   name: pointrcnn
   classes: [Car, Pedestrian, Cyclist]
   in_channels: 4
-  num_points: 4096
+  num_points: 8192
   plugin: mge_dse
   plugin_size: slim
   plugin_weight: 1.0
@@ -49,7 +49,7 @@ model:
     max_detections: 50
 data:
   spec: simulated
-  num_points: 4096
+  num_points: 8192
   train_size: 1000
   val_size: 100
   test_size: 300
@@ -57,7 +57,7 @@ data:
   sampling: stratified # points kept per frame: stratified (by range, no density cliff), far (PointRCNN) or random
   cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
 train:
-  epochs: 8
+  epochs: 10
   batch_size: 2
   optimizer: adamw
   lr: 0.003

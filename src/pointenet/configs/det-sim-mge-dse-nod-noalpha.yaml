@@ -4,14 +4,14 @@
 # and from det-sim-mge-dse only in d: both have no class weight, and the focal loss here is
 # 2 x eq. 8 at the constant d = 1/2 (eq. 8: weight d, exponent 1/d); no distance branch (360
 # parameters fewer) and so no distance cross-entropy. Same layers as det-sim-mge-dse-nod.
-# Everything else is det-sim-mge-dse.yaml's. Benchmark: 4,096 points per frame (camera field of
+# Everything else is det-sim-mge-dse.yaml's. Benchmark: 8,192 points per frame (camera field of
 # view), simulated KITTI-like frames (pointenet.data.lidar_sim), train / val / test frames from
 # disjoint seeds; see docs/detection-results.md.
 model:
   name: pointrcnn
   classes: [Car, Pedestrian, Cyclist]
   in_channels: 4
-  num_points: 4096
+  num_points: 8192
   plugin: mge_dse_nod
   plugin_size: slim
   plugin_weight: 1.0
@@ -47,7 +47,7 @@ model:
     max_detections: 50
 data:
   spec: simulated
-  num_points: 4096
+  num_points: 8192
   train_size: 1000
   val_size: 100
   test_size: 300
@@ -55,7 +55,7 @@ data:
   sampling: stratified # points kept per frame: stratified (by range, no density cliff), far (PointRCNN) or random
   cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
 train:
-  epochs: 8
+  epochs: 10
   batch_size: 2
   optimizer: adamw
   lr: 0.003

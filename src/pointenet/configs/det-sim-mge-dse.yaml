@@ -1,13 +1,13 @@
 # Table 7 ablation on the simulator, row 4: slim detector + MGE + DSE with the distance factor d
 # (eq. 8): the full PointeNet plug-in.
-# The PointRCNN det-sim*.yaml presets are identical except `model.plugin` (and `plugin_args`). Benchmark: 4,096 points per
+# The PointRCNN det-sim*.yaml presets are identical except `model.plugin` (and `plugin_args`). Benchmark: 8,192 points per
 # frame (camera field of view), simulated KITTI-like frames (pointenet.data.lidar_sim), train /
 # val / test frames from disjoint seeds; see docs/detection-results.md.
 model:
   name: pointrcnn
   classes: [Car, Pedestrian, Cyclist]
   in_channels: 4
-  num_points: 4096
+  num_points: 8192
   plugin: mge_dse
   plugin_size: slim
   plugin_weight: 1.0
@@ -41,7 +41,7 @@ model:
     max_detections: 50
 data:
   spec: simulated
-  num_points: 4096
+  num_points: 8192
   train_size: 1000
   val_size: 100
   test_size: 300
@@ -49,7 +49,7 @@ data:
   sampling: stratified # points kept per frame: stratified (by range, no density cliff), far (PointRCNN) or random
   cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
 train:
-  epochs: 8
+  epochs: 10
   batch_size: 2
   optimizer: adamw
   lr: 0.003

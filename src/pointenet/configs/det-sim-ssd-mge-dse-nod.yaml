@@ -2,13 +2,14 @@
 # distance factor (standard focal loss).
 # The det-sim-ssd*.yaml presets are identical except `model.plugin` (and `plugin_args`); their backbone, plug-in
 # size, data and train sections are those of the det-sim*.yaml (PointRCNN) presets, only the
-# detector head differs (model point-ssd: one per-point head, centre-ness-aware scores, rotated NMS
-# per class; pointenet.models.detector.single_stage).
+# detector head differs (model point-ssd: per-point class and vote heads, box heads on the features
+# grouped at the voted centres, centre-ness-aware scores, rotated NMS per class;
+# pointenet.models.detector.single_stage).
 model:
   name: point-ssd
   classes: [Car, Pedestrian, Cyclist]
   in_channels: 4
-  num_points: 4096
+  num_points: 8192
   plugin: mge_dse_nod
   plugin_size: slim
   plugin_weight: 1.0
@@ -24,6 +25,11 @@ model:
     fp_mlps: [[64, 64], [64, 64], [128, 128], [128, 128]]
   head:
     head_dims: [64, 64]  # hidden widths of the class and box heads
+    aggregate: vote      # box heads on features grouped around voted centres (3DSSD's candidate layer)
+    candidates: 128      # per class, its best scoring points of the frame, whose votes become box origins
+    vote_radii: [1.6, 3.2]
+    vote_nsamples: [16, 32]
+    vote_mlps: [[64, 128], [64, 128]]
     beta: 0.111          # smooth-L1 beta of the residual box code
     corner_weight: 1.0
     pre_nms: 1024        # best scoring points decoded at inference
@@ -32,7 +38,7 @@ model:
     max_detections: 50
 data:
   spec: simulated
-  num_points: 4096
+  num_points: 8192
   train_size: 1000
   val_size: 100
   test_size: 300
@@ -40,7 +46,7 @@ data:
   sampling: stratified # points kept per frame: stratified (by range, no density cliff), far (PointRCNN) or random
   cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
 train:
-  epochs: 8
+  epochs: 10
   batch_size: 2
   optimizer: adamw
   lr: 0.003

@@ -40,12 +40,17 @@ class SetAbstraction(nn.Module):
             raise ValueError(f"too few points for this backbone: a level samples {self.npoint} centres with "
                              f"{max(self.nsamples)} neighbours from {xyz.shape[1]} points")
         centres = gather(xyz, farthest_point_sample(xyz, self.npoint))
+        return centres, self.group(xyz, feat, centres)
+
+    def group(self, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor) -> torch.Tensor:
+        """The level's features at given ``centres [B, S, 3]`` (any points, not only FPS's):
+        ``xyz [B, N, 3]``, ``feat [B, N, C] | None`` -> ``[B, S, out_dim]``."""
         d2, idx = knn(centres, xyz, max(self.nsamples))
         outs = []
         for r, k, mlp in zip(self.radii, self.nsamples, self.mlps):
             x = group_points(xyz, feat, centres, ball_query(d2, idx, r, k), r)
             outs.append(mlp(x).max(2).values)
-        return centres, torch.cat(outs, -1)
+        return torch.cat(outs, -1)
 
 
 class Propagation(nn.Module):

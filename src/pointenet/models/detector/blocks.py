@@ -3,6 +3,8 @@ ReLU without normalisation)."""
 
 from __future__ import annotations
 
+import math
+
 from torch import nn
 
 from ...nn.layers import LinearBN
@@ -35,3 +37,11 @@ def mlp_head(in_dim: int, hidden, out_dim: int, norm: str = "bn") -> nn.Sequenti
     dims = [in_dim, *hidden]
     return nn.Sequential(*[linear_act(a, b, norm) for a, b in zip(dims[:-1], dims[1:])],
                          nn.Linear(dims[-1], out_dim))
+
+
+def class_head(in_dim: int, hidden, num_classes: int, norm: str = "bn") -> nn.Sequential:
+    """:func:`mlp_head` to ``num_classes`` sigmoid logits whose last bias starts at the focal-loss
+    prior: every class scores 0.01 at initialisation (``bias = -log 99``)."""
+    head = mlp_head(in_dim, hidden, num_classes, norm)
+    nn.init.constant_(head[-1].bias, -math.log(99.0))
+    return head

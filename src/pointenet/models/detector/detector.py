@@ -15,7 +15,7 @@ from ...ops.boxes import nms_rotated
 from ..registry import register_model
 from ..scene import PointeNetPlugin
 from .backbone import KITTI_BACKBONE, PointNet2Backbone
-from .blocks import mlp_head
+from .blocks import class_head, mlp_head
 from .canonical import boxes_from_canonical, canonical_anchors
 from .coders import BinBasedCoder, ResidualCoder
 from .heads import RefineNet, pool_roi_points
@@ -232,8 +232,7 @@ class PointRCNN(PointDetector):
         self.coder = (BinBasedCoder(r["loc_scope"], r["loc_bin_size"], r["num_heading_bin"]) if box_coder == "bin"
                       else ResidualCoder(encode_angle_by_sincos=True))
         self.residual = ResidualCoder()
-        self.cls_head = mlp_head(feat, [r["head_dim"]], len(self.classes))
-        nn.init.constant_(self.cls_head[-1].bias, -math.log(99.0))   # focal-loss prior 0.01
+        self.cls_head = class_head(feat, [r["head_dim"]], len(self.classes))
         self.reg_head = mlp_head(feat, [r["head_dim"]], self.coder.code_size)
         c = self.rcnn_cfg
         self.refine = RefineNet(feat, c["local_dim"], c["merge_dim"], c["mlps"], c["head_dims"], norm=head_norm)

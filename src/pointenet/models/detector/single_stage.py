@@ -3,12 +3,14 @@ backbone, a second host of the PointeNet plug-in.
 
 Yang et al., "3DSSD: Point-based 3D Single Stage Object Detector" (CVPR 2020) and Zhang et al.,
 "Not All Points Are Equal: Learning Highly Efficient Point-based Detectors for 3D LiDAR Point
-Clouds" (IA-SSD, CVPR 2022), reduced to one dense head on the features PointRCNN's stage 1 sees:
+Clouds" (IA-SSD, CVPR 2022), reduced to one dense head on the features PointRCNN's stage 1 sees,
+either on every point or on the features grouped around the voted centres of candidate points
+(``head.aggregate``, below):
 
 1. **Features**: the :class:`~.backbone.PointNet2Backbone` features of every input point,
    concatenated row by row with the plug-in's (``plugin: mge | mge_dse | mge_dse_nod``), exactly as
    :class:`~.detector.PointRCNN` builds them (the shared :class:`~.detector.PointDetector`).
-2. **Head**, per point: class logits ``[N, K]`` (one sigmoid per class) and a residual box code
+2. **Head**, per point (per candidate with ``aggregate: vote``): class logits ``[N, K]`` (one sigmoid per class) and a residual box code
    ``[N, 8]`` (:class:`~.coders.ResidualCoder` with a sin / cos heading) against a box of the
    class's mean size and yaw 0 on the point: its first three entries are the **vote**, the offset
    from the point to the object centre (over the mean size's BEV diagonal, and height), then the
@@ -30,21 +32,30 @@ detected class, foreground; in its ``gt_margin`` or in a box labelled -1, ignore
 true boxes, times ``corner_weight``), ``plugin`` (the plug-in's DSE loss on the foreground labels,
 times ``plugin_weight``, as in PointRCNN); ``loss`` is their sum.
 
-Not here: 3DSSD's candidate sampling (F-FPS) and vote-centred grouping layer, IA-SSD's
-instance-aware down-sampling; every input point is a candidate, and its own features predict its
-box.
+**Vote-centred aggregation** (``head.aggregate: vote``, 3DSSD's candidate layer with IA-SSD's
+class-aware candidate sampling): a per-point class head (``ssd_seg``, the hard-target focal loss on
+the point labels) and a per-point vote head (``ssd_vote``: smooth-L1 of the offset from a
+foreground point to its box's centre, metres, times ``vote_weight``); for each class, the
+``candidates`` points of the frame with the best score of that class (so that the many points of
+cars do not crowd out pedestrians and cyclists); at each candidate's voted centre (point + vote, not
+back-propagated) a multi-scale set-abstraction group of the backbone's point features
+(``vote_radii``, ``vote_nsamples``, ``vote_mlps``); the class and box heads above run on those
+aggregated features, each candidate's box coded against a mean-size box on its voted centre and
+labelled with its point's label. With ``aggregate: none`` every input point is a candidate and its
+own features predict its box (no vote head, no grouping). Not here: 3DSSD's F-FPS and IA-SSD's
+hierarchical instance-aware down-sampling (one candidate layer on the backbone's output).
 """
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 
+from ...ops import gather
 from ...ops.boxes import box_corners, nms_rotated
 from ..registry import register_model
-from .blocks import mlp_head
+from .backbone import SetAbstraction
+from .blocks import class_head, mlp_head
 from .canonical import canonical_transform
 from .coders import ResidualCoder
 from .detector import CLASSES, PointDetector, _merged, point_boxes
@@ -53,7 +64,11 @@ from .targets import flat_box_index
 #: Options of the head (``head:``): hidden widths, labels, losses, inference.
 SSD_DEFAULTS = dict(head_dims=(128, 128), gt_margin=0.2, focal_alpha=0.25, focal_gamma=2.0, reg_weight=1.0,
                     corner_weight=1.0, beta=1.0 / 9.0, pre_nms=1024, score_thresh=0.05, nms_thresh=0.1,
-                    max_detections=100)
+                    max_detections=100, aggregate="none", candidates=128, vote_radii=(1.6, 3.2),
+                    vote_nsamples=(16, 32), vote_mlps=((64, 128), (64, 128)), vote_weight=1.0)
+#: Where the box heads look (``head.aggregate``): each point's own features (``none``), or the
+#: features grouped around the voted centres of the best scoring candidate points (``vote``).
+AGGREGATES = ("none", "vote")
 
 
 # ---------------------------------------------------------------------------------- targets
@@ -106,6 +121,28 @@ def corner_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return F.smooth_l1_loss(d, torch.zeros_like(d), beta=1.0)
 
 
+def focal_class_loss(cls: torch.Tensor, fg: torch.Tensor, pcls: torch.Tensor, fg_target: torch.Tensor,
+                     cfg: dict) -> torch.Tensor:
+    """Soft focal loss (:func:`soft_focal_loss`) of ``cls [B, N, K]`` against
+    :func:`class_targets` (``fg_target [F]`` in the class column of each foreground point), summed
+    over the points not ignored (``fg >= 0``), over the foreground count."""
+    target = class_targets(fg, pcls, fg_target.to(cls.dtype), cls.shape[-1])
+    per = soft_focal_loss(cls, target, cfg["focal_gamma"], cfg["focal_alpha"]).sum(-1)
+    return (per * (fg >= 0).to(per.dtype)).sum() / max(int((fg == 1).sum()), 1)
+
+
+def vote_loss(votes: torch.Tensor, xyz: torch.Tensor, fg: torch.Tensor, pbox: torch.Tensor, gt_boxes,
+              beta: float) -> torch.Tensor:
+    """Smooth-L1 (``beta``) of each foreground point's vote against the offset from the point to its
+    box's centre (metres), summed over x, y, z, mean over the foreground points.
+    Shapes: ``votes / xyz [B, N, 3]``, ``fg / pbox [B, N]``, ``gt_boxes`` one ``[M_b, 7]`` per frame."""
+    b, i = torch.nonzero(fg == 1, as_tuple=True)
+    if not len(b):
+        return votes.sum() * 0.0
+    centres = torch.cat(gt_boxes)[flat_box_index(pbox, gt_boxes)[b, i], :3].to(votes.dtype)
+    return F.smooth_l1_loss(votes[b, i], centres - xyz[b, i], beta=beta, reduction="none").sum(1).mean()
+
+
 def ssd_loss(coder: ResidualCoder, mean_sizes: torch.Tensor, cfg: dict, xyz, cls, reg, fg, pcls, pbox,
              gt_boxes) -> dict:
     """The head's losses of a batch (see the module docstring): ``ssd_cls``, ``ssd_reg``,
@@ -114,7 +151,6 @@ def ssd_loss(coder: ResidualCoder, mean_sizes: torch.Tensor, cfg: dict, xyz, cls
     Shapes: ``xyz [B, N, 3]``, ``cls [B, N, K]``, ``reg [B, N, 8]``, ``fg / pcls / pbox [B, N]``
     (:func:`~.targets.point_targets`), ``gt_boxes`` one ``[M_b, 7]`` per frame, ``mean_sizes [K, 3]``."""
     b, i = torch.nonzero(fg == 1, as_tuple=True)
-    n_fg = max(len(b), 1)
     if len(b):
         boxes = torch.cat(gt_boxes)[flat_box_index(pbox, gt_boxes)[b, i]]
         mean = mean_sizes[pcls[b, i]].to(xyz.dtype)
@@ -127,10 +163,7 @@ def ssd_loss(coder: ResidualCoder, mean_sizes: torch.Tensor, cfg: dict, xyz, cls
     else:
         t = cls.new_zeros(0)
         reg_loss = corners = reg.sum() * 0.0
-    target = class_targets(fg, pcls, t, cls.shape[-1])
-    per = soft_focal_loss(cls, target, cfg["focal_gamma"], cfg["focal_alpha"]).sum(-1)
-    cls_loss = (per * (fg >= 0).to(per.dtype)).sum() / n_fg
-    return {"ssd_cls": cls_loss, "ssd_reg": reg_loss * cfg["reg_weight"], "ssd_corner": corners * cfg["corner_weight"],
+    return {"ssd_cls": focal_class_loss(cls, fg, pcls, t, cfg), "ssd_reg": reg_loss * cfg["reg_weight"], "ssd_corner": corners * cfg["corner_weight"],
             "fg_centreness": t.mean() if len(t) else cls.new_zeros(())}
 
 
@@ -154,6 +187,10 @@ def nms_per_class(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tenso
 
 
 # ------------------------------------------------------------------------------------ the model
+
+#: The loss terms ``loss`` sums (``ssd_seg`` / ``ssd_vote`` only with ``aggregate: vote``).
+LOSS_TERMS = ("ssd_cls", "ssd_reg", "ssd_corner", "ssd_seg", "ssd_vote", "plugin")
+
 
 
 @register_model("point-ssd", task="detection")
@@ -190,10 +227,18 @@ class PointSSD(PointDetector):
         self.head_cfg = _merged(SSD_DEFAULTS, head, "head")
         self._build_features(backbone, plugin, plugin_size, plugin_args, plugin_weight)
         self.coder = ResidualCoder(encode_angle_by_sincos=True)
-        hidden = list(self.head_cfg["head_dims"])
-        self.cls_head = mlp_head(self.feature_dim, hidden, len(self.classes))
-        torch.nn.init.constant_(self.cls_head[-1].bias, -math.log(99.0))   # focal-loss prior 0.01
-        self.reg_head = mlp_head(self.feature_dim, hidden, self.coder.code_size)
+        c, k = self.head_cfg, len(self.classes)
+        if c["aggregate"] not in AGGREGATES:
+            raise ValueError(f"unknown head.aggregate {c['aggregate']!r}; choose one of {AGGREGATES}")
+        hidden, box_dim = list(c["head_dims"]), self.feature_dim
+        if c["aggregate"] == "vote":
+            self.seg_head = class_head(self.feature_dim, hidden, k)
+            self.vote_head = mlp_head(self.feature_dim, hidden, 3)
+            self.aggregation = SetAbstraction(self.feature_dim, c["candidates"], c["vote_radii"], c["vote_nsamples"],
+                                              c["vote_mlps"])
+            box_dim = self.aggregation.out_dim
+        self.cls_head = class_head(box_dim, hidden, k)
+        self.reg_head = mlp_head(box_dim, hidden, self.coder.code_size)
 
     @property
     def rpn_cfg(self) -> dict:
@@ -201,21 +246,40 @@ class PointSSD(PointDetector):
         ``rpn_cfg["gt_margin"]``)."""
         return self.head_cfg
 
-    def head(self, points: torch.Tensor):
-        """``points [B, N, 3+]`` -> ``(features [B, N, C], plug-in output or None, cls [B, N, K],
-        reg [B, N, 8])``."""
+    def head(self, points: torch.Tensor) -> dict:
+        """``points [B, N, 3+]`` -> the heads' outputs: ``feat [B, N, C]``, ``plug`` (plug-in output
+        or None), ``seg [B, N, K]`` (per-point class logits), ``votes [B, N, 3]`` or None, and per
+        box origin (every point, or the ``M = K * candidates`` candidates' voted centres, class by class) ``xyz [B, M, 3]``,
+        ``cls [B, M, K]``, ``reg [B, M, 8]``, ``index [B, M]`` (the candidates' points, or None)."""
         feat, plug = self.point_features(points)
-        return feat, plug, self.cls_head(feat), self.reg_head(feat)
+        xyz = points[..., :3]
+        if self.head_cfg["aggregate"] == "none":
+            cls = self.cls_head(feat)
+            return dict(feat=feat, plug=plug, seg=cls, votes=None, xyz=xyz, cls=cls, reg=self.reg_head(feat),
+                        index=None)
+        seg, votes = self.seg_head(feat), self.vote_head(feat)
+        m = min(int(self.head_cfg["candidates"]), points.shape[1])
+        index = seg.detach().topk(m, dim=1).indices.transpose(1, 2).reshape(len(points), -1)   # class-major
+        centres = gather(xyz.contiguous(), index) + gather(votes.detach(), index)
+        agg = self.aggregation.group(xyz.contiguous(), feat, centres)
+        return dict(feat=feat, plug=plug, seg=seg, votes=votes, xyz=centres, cls=self.cls_head(agg),
+                    reg=self.reg_head(agg), index=index)
 
     def _train_forward(self, points, gt_boxes, gt_labels) -> dict:
-        feat, plug, cls, reg = self.head(points)
-        margin = self.head_cfg["gt_margin"]
-        gt_boxes, gt_labels, fg, pcls, pbox = self.point_labels(points, gt_boxes, gt_labels, margin)
-        out = ssd_loss(self.coder, self.mean_sizes, self.head_cfg, points[..., :3], cls, reg, fg, pcls, pbox,
-                       gt_boxes)
-        out["plugin"] = self.plugin_loss(plug, fg, feat)
-        out["loss"] = out["ssd_cls"] + out["ssd_reg"] + out["ssd_corner"] + out["plugin"]
-        out.update(self.seg_stats(cls.detach().sigmoid().max(-1).values, fg))
+        h = self.head(points)
+        c = self.head_cfg
+        gt_boxes, gt_labels, fg, pcls, pbox = self.point_labels(points, gt_boxes, gt_labels, c["gt_margin"])
+        if h["index"] is None:
+            out = ssd_loss(self.coder, self.mean_sizes, c, h["xyz"], h["cls"], h["reg"], fg, pcls, pbox, gt_boxes)
+        else:
+            take = lambda t: torch.gather(t, 1, h["index"])       # noqa: E731  the candidates' labels
+            out = ssd_loss(self.coder, self.mean_sizes, c, h["xyz"], h["cls"], h["reg"], take(fg), take(pcls),
+                           take(pbox), gt_boxes)
+            out["ssd_seg"] = focal_class_loss(h["seg"], fg, pcls, h["seg"].new_ones(int((fg == 1).sum())), c)
+            out["ssd_vote"] = vote_loss(h["votes"], points[..., :3], fg, pbox, gt_boxes, c["beta"]) * c["vote_weight"]
+        out["plugin"] = self.plugin_loss(h["plug"], fg, h["feat"])
+        out["loss"] = sum(out[k] for k in LOSS_TERMS if k in out)
+        out.update(self.seg_stats(h["seg"].detach().sigmoid().max(-1).values, fg))
         return out
 
     @torch.no_grad()
@@ -232,11 +296,11 @@ class PointSSD(PointDetector):
 
     @torch.no_grad()
     def _detect(self, points: torch.Tensor) -> list[dict]:
-        _, plug, cls, reg = self.head(points)
-        seg, dse = cls.sigmoid().max(-1).values, self.dse_scores(plug)
+        h = self.head(points)
+        seg, dse = h["seg"].sigmoid().max(-1).values, self.dse_scores(h["plug"])
         out = []
         for b in range(len(points)):
-            out.append(self.detections(points[b, :, :3], cls[b], reg[b]))
+            out.append(self.detections(h["xyz"][b], h["cls"][b], h["reg"][b]))
             out[-1]["seg_scores"] = seg[b]
             out[-1]["dse_scores"] = dse[b] if dse is not None else None
         return out
