@@ -9,7 +9,8 @@ inference options (``rpn`` / ``rcnn`` for PointRCNN, ``head`` for the single sta
 YAML); the first row is always the checkpoint's own options. Frames: the checkpoint's own
 ``--split`` (``data`` section of its config; default ``val``, so that the choice is made without
 the test split), the first ``--frames`` of them (default all). Prints 3D AP_R40 (Car easy /
-moderate / hard, Pedestrian and Cyclist moderate, mean moderate) and seconds per frame per row.
+moderate / hard, Pedestrian and Cyclist moderate, mean moderate) and seconds per frame per row;
+``--json`` gives every scalar metric of ``pointenet.tasks.detection.evaluate`` (BEV, by range).
 The options are read at every forward pass, so one loaded model serves every row.
 """
 
@@ -68,7 +69,8 @@ def sweep(model, ds, rows: list[dict], batch_size: int = 2) -> list[dict]:
         res = T.evaluate(model, DataLoader(ds, batch_size=batch_size, collate_fn=T.collate), ds)
         seconds = (time.perf_counter() - start) / len(ds)
         apply_row(model, old)
-        out.append({"set": row, **{k: float(res[k]) for k in COLUMNS}, "s_per_frame": seconds})
+        scalars = {k: float(v) for k, v in res.items() if isinstance(v, (int, float))}
+        out.append({"set": row, **scalars, "s_per_frame": seconds})
     return out
 
 

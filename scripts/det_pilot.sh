@@ -25,6 +25,8 @@ BUDGET=("$@")
 if [ ${#BUDGET[@]} -eq 0 ]; then
   BUDGET=(train.epochs=2 data.train_size=1000 data.val_size=100 data.test_size=300)
 fi
+# The pilot's frame size and test-time proposal NMS (the presets' values when it ran).
+BUDGET+=(data.num_points=4096 model.num_points=4096 model.rpn.nms_test=0.85)
 # Every row starts from BASE, PointRCNN's rules (the det-sim presets' values before the pilot), and
 # changes what its name says; the last row changes them all to the det-sim presets' values now.
 BASE="train.schedule_per=epoch train.warmup_epochs=0 train.grad_clip=null model.rpn.beta=1.0"

@@ -37,6 +37,7 @@ model:
     post_nms_train: 64
     pre_nms_test: 1024
     post_nms_test: 50
+    nms_test: 0.7      # BEV IoU of the test-time proposal NMS (PointRCNN: 0.85), chosen on validation
     beta: 0.111        # smooth-L1 beta of the stage-1 box regression (targets of order 0.1)
     proposal_nms: per_class  # top-k and NMS among each class's points (agnostic: PointRCNN's)
   rcnn:
