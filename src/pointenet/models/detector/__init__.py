@@ -43,8 +43,9 @@ Files by role: ``backbone.py`` (PointNet++ MSG backbone; its grouping op is
 ``heads.py`` (RoI pooling and the refinement network), ``losses.py`` (both stages' losses),
 ``detector.py`` (:class:`PointRCNN`, which ties them together, on :class:`PointDetector`, the
 backbone, plug-in features and labels both detectors share), ``single_stage.py``
-(:class:`PointSSD`: one per-point head on the same features, a residual box code whose centre
-offset is the vote, centre-ness-aware class scores, rotated NMS per class).
+(:class:`PointSSD`: a dense head on the same features, on every point or, with
+``head.aggregate: vote``, on features grouped around the voted centres of each class's best
+points; a residual box code, centre-ness-aware class scores, rotated NMS per class).
 """
 
 from .backbone import KITTI_BACKBONE, PointNet2Backbone, Propagation, SetAbstraction
