@@ -237,11 +237,13 @@ def test_presets_change_only_the_model_of_det_sim():
     assert count(ssd.backbone) == count(pointrcnn.backbone) and count(ssd.plugin) == count(pointrcnn.plugin)
 
 
-def test_overfits_one_synthetic_frame():
-    """200 Adam steps on one frame (two cars, a pedestrian, an ignored van): the loss falls by more
-    than 10x and the three best detections are the three objects, each with its class and a 3D IoU
-    above 0.5 (so built, seeds 0-2 reach IoU 0.77-0.94)."""
-    model = tiny()
+@pytest.mark.parametrize("aggregate", ["none", "vote"])
+def test_overfits_one_synthetic_frame(aggregate):
+    """200 Adam steps on one frame (two cars, a pedestrian, an ignored van), boxes from each point
+    or from the vote-centred groups: the loss falls by more than 10x and the three best detections
+    are the three objects, each with its class and a 3D IoU above 0.5 (so built, seeds 0-2 reach
+    IoU 0.77-0.94 without aggregation)."""
+    model = tiny() if aggregate == "none" else tiny_vote()
     pts, boxes, labels = synthetic_frame(0)
     opt = torch.optim.Adam(model.parameters(), lr=0.01)
     losses = []
@@ -351,27 +353,6 @@ def test_vote_output_contract_and_gradients():
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in part.parameters()), part
     with pytest.raises(ValueError, match="aggregate"):
         tiny(head=dict(aggregate="voted"))
-
-
-def test_vote_aggregation_overfits_one_synthetic_frame():
-    """As ``test_overfits_one_synthetic_frame`` with the vote-centred heads: the three best
-    detections are the three objects, each with its class and a 3D IoU above 0.5."""
-    model = tiny_vote()
-    pts, boxes, labels = synthetic_frame(0)
-    opt = torch.optim.Adam(model.parameters(), lr=0.01)
-    losses = []
-    for _ in range(200):
-        out = model.train()(pts, boxes, labels)
-        opt.zero_grad()
-        out["loss"].backward()
-        opt.step()
-        losses.append(float(out["loss"].detach()))
-    assert sum(losses[-10:]) / 10 < 0.1 * sum(losses[:3]) / 3
-    det = model.eval()(pts)[0]
-    iou = iou_3d(det["boxes"][:3], boxes[0][:3])
-    same = det["labels"][:3, None] == labels[0][None, :3]
-    best = torch.where(same, iou, torch.zeros_like(iou)).max(0).values
-    assert (best > 0.5).all(), best
 
 
 # ------------------------------------------------------------------------------- command line

@@ -317,30 +317,39 @@ def test_pilot_report_differences_to_the_base_row_by_hand(tmp_path):
     assert "not finished" in lines[-1]
 
 
-def test_det_recall_of_an_oracle_detector_is_one(tmp_path):
-    """A 'detector' that returns each frame's ground truth (label -1 types left out) finds every
-    object: detection recall 1; with proposals that are the boxes shifted by 1 m (IoU < 0.5 for
-    every class), proposal recall 0."""
+DETECTED = ["Car", "Pedestrian", "Cyclist"]
+
+
+@pytest.fixture
+def oracle_frames(tmp_path):
+    """Two simulated test frames and, per frame, its boxes ``[M, 7]`` and labels ``[M]`` of the
+    detected classes (label -1 types left out): what an oracle detector returns."""
     from pointenet.data.scenes import SimulatedScenes
     from pointenet.tasks.detection import gt_labels
 
-    rec = _script("det_recall")
     ds = SimulatedScenes("test", 2, 4096, cache=str(tmp_path))
-    classes = ["Car", "Pedestrian", "Cyclist"]
-    truth = [ds[i] for i in range(2)]
+    truth = []
+    for i in range(2):
+        f = ds[i]
+        lab = gt_labels(f["gt_names"], DETECTED)
+        truth.append((torch.as_tensor(f["gt_boxes"]).float()[lab >= 0], lab[lab >= 0]))
+    return ds, truth
+
+
+def test_det_recall_of_an_oracle_detector_is_one(oracle_frames):
+    """A 'detector' that returns each frame's ground truth finds every object: detection recall 1;
+    with proposals that are the boxes shifted by 2 m (IoU < 0.5 for every class), proposal
+    recall 0."""
+    rec = _script("det_recall")
+    ds, truth = oracle_frames
 
     class Oracle(torch.nn.Module):
         def __init__(self):
             super().__init__()
-            self.classes, self.i = classes, 0
-
-        def _frame(self):
-            f = truth[self.i]
-            lab = gt_labels(f["gt_names"], classes)
-            return torch.as_tensor(f["gt_boxes"]).float()[lab >= 0], lab[lab >= 0]
+            self.classes, self.i = DETECTED, 0
 
         def forward(self, pts):
-            boxes, lab = self._frame()
+            boxes, lab = truth[self.i]
             self.i += 1
             return [{"boxes": boxes, "labels": lab, "scores": torch.ones(len(lab))}]
 
@@ -348,9 +357,7 @@ def test_det_recall_of_an_oracle_detector_is_one(tmp_path):
             return None, None, torch.zeros(1, 1, 3), torch.zeros(1, 1, 8)
 
         def proposals(self, xyz, cls, reg):
-            self.i -= 1
-            boxes, lab = self._frame()
-            self.i += 1
+            boxes, lab = truth[self.i - 1]
             return boxes + torch.tensor([2.0, 0, 0, 0, 0, 0, 0]), torch.ones(len(lab)), lab
 
     res = rec.recall(Oracle(), ds, frames=2)
@@ -361,16 +368,14 @@ def test_det_recall_of_an_oracle_detector_is_one(tmp_path):
         assert s["detection_recall"] == 1.0 and s["proposal_recall"] == 0.0 and s["median_points"] >= 5
 
 
-def test_det_inference_sweep_sets_and_restores_options_of_an_oracle_detector(tmp_path):
+def test_det_inference_sweep_sets_and_restores_options_of_an_oracle_detector(oracle_frames):
     """A 'detector' that returns each frame's ground truth, capped at its ``rcnn.max_detections``:
     its own options score what ``evaluate`` gives it directly (above 0; below 100 on two frames,
     where the devkit's 40 recall points outnumber the objects), the row ``rcnn.max_detections=0``
     scores 0, and the model's options are restored after the sweep; malformed rows are refused."""
     from torch.utils.data import DataLoader
 
-    from pointenet.data.scenes import SimulatedScenes
     from pointenet.tasks import detection as T
-    from pointenet.tasks.detection import gt_labels
 
     sw = _script("det_inference_sweep")
     assert sw.parse_row("rpn.nms_test=0.7, rcnn.max_detections=100") == {
@@ -378,24 +383,17 @@ def test_det_inference_sweep_sets_and_restores_options_of_an_oracle_detector(tmp
     for bad in ("nms_test=0.7", "rpn.nms_test", "stage.nms=1"):
         with pytest.raises(SystemExit):
             sw.parse_row(bad)
-    ds = SimulatedScenes("test", 2, 4096, cache=str(tmp_path))
-    classes = ["Car", "Pedestrian", "Cyclist"]
-    truth = [ds[i] for i in range(2)]
+    ds, truth = oracle_frames
 
     class Oracle(torch.nn.Module):
         def __init__(self):
             super().__init__()
-            self.classes, self.rpn_cfg, self.rcnn_cfg = classes, {"gt_margin": 0.2}, {"max_detections": 100}
+            self.classes, self.rpn_cfg, self.rcnn_cfg = DETECTED, {"gt_margin": 0.2}, {"max_detections": 100}
 
         def forward(self, pts):
-            out = []
-            for j in range(len(pts)):
-                f = truth[j]
-                lab = gt_labels(f["gt_names"], classes)
-                k = self.rcnn_cfg["max_detections"]
-                out.append({"boxes": torch.as_tensor(f["gt_boxes"]).float()[lab >= 0][:k], "labels": lab[lab >= 0][:k],
-                            "scores": torch.ones(int((lab >= 0).sum()))[:k], "seg_scores": torch.zeros(pts.shape[1])})
-            return out
+            k = self.rcnn_cfg["max_detections"]
+            return [{"boxes": boxes[:k], "labels": lab[:k], "scores": torch.ones(len(lab))[:k],
+                     "seg_scores": torch.zeros(pts.shape[1])} for boxes, lab in truth[:len(pts)]]
 
     model = Oracle()
     res = sw.sweep(model, ds, [{}, {"rcnn": {"max_detections": 0}}])
