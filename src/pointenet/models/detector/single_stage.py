@@ -10,12 +10,12 @@ either on every point or on the features grouped around the voted centres of can
 1. **Features**: the :class:`~.backbone.PointNet2Backbone` features of every input point,
    concatenated row by row with the plug-in's (``plugin: mge | mge_dse | mge_dse_nod``), exactly as
    :class:`~.detector.PointRCNN` builds them (the shared :class:`~.detector.PointDetector`).
-2. **Head**, per point (per candidate with ``aggregate: vote``): class logits ``[N, K]`` (one sigmoid per class) and a residual box code
-   ``[N, 8]`` (:class:`~.coders.ResidualCoder` with a sin / cos heading) against a box of the
-   class's mean size and yaw 0 on the point: its first three entries are the **vote**, the offset
-   from the point to the object centre (over the mean size's BEV diagonal, and height), then the
-   log sizes over the mean size and ``(cos yaw - 1, sin yaw)``. The voted centre of a point is
-   its decoded box centre.
+2. **Head**, per point (per candidate with ``aggregate: vote``): class logits ``[N, K]`` (one
+   sigmoid per class) and a residual box code ``[N, 8]`` (:class:`~.coders.ResidualCoder` with a
+   sin / cos heading) against a box of the class's mean size and yaw 0 on the point: its first
+   three entries are the **vote**, the offset from the point to the object centre (over the mean
+   size's BEV diagonal, and height), then the log sizes over the mean size and
+   ``(cos yaw - 1, sin yaw)``. The voted centre of a point is its decoded box centre.
 3. **Centre-ness-aware confidence** (3DSSD): the classification target of a foreground point is
    *set to* the centre-ness of its voted centre in its ground-truth box (:func:`centreness`, 0 when
    the vote leaves the box), 0 for background; the class score therefore ranks points by how
@@ -163,8 +163,8 @@ def ssd_loss(coder: ResidualCoder, mean_sizes: torch.Tensor, cfg: dict, xyz, cls
     else:
         t = cls.new_zeros(0)
         reg_loss = corners = reg.sum() * 0.0
-    return {"ssd_cls": focal_class_loss(cls, fg, pcls, t, cfg), "ssd_reg": reg_loss * cfg["reg_weight"], "ssd_corner": corners * cfg["corner_weight"],
-            "fg_centreness": t.mean() if len(t) else cls.new_zeros(())}
+    return {"ssd_cls": focal_class_loss(cls, fg, pcls, t, cfg), "ssd_reg": reg_loss * cfg["reg_weight"],
+            "ssd_corner": corners * cfg["corner_weight"], "fg_centreness": t.mean() if len(t) else cls.new_zeros(())}
 
 
 # ---------------------------------------------------------------------------------- inference
@@ -190,7 +190,6 @@ def nms_per_class(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tenso
 
 #: The loss terms ``loss`` sums (``ssd_seg`` / ``ssd_vote`` only with ``aggregate: vote``).
 LOSS_TERMS = ("ssd_cls", "ssd_reg", "ssd_corner", "ssd_seg", "ssd_vote", "plugin")
-
 
 
 @register_model("point-ssd", task="detection")
@@ -249,8 +248,9 @@ class PointSSD(PointDetector):
     def head(self, points: torch.Tensor) -> dict:
         """``points [B, N, 3+]`` -> the heads' outputs: ``feat [B, N, C]``, ``plug`` (plug-in output
         or None), ``seg [B, N, K]`` (per-point class logits), ``votes [B, N, 3]`` or None, and per
-        box origin (every point, or the ``M = K * candidates`` candidates' voted centres, class by class) ``xyz [B, M, 3]``,
-        ``cls [B, M, K]``, ``reg [B, M, 8]``, ``index [B, M]`` (the candidates' points, or None)."""
+        box origin (every point, or the voted centres of the ``M = K * candidates`` candidates,
+        class by class) ``xyz [B, M, 3]``, ``cls [B, M, K]``, ``reg [B, M, 8]``, ``index [B, M]``
+        (the candidates' points, or None)."""
         feat, plug = self.point_features(points)
         xyz = points[..., :3]
         if self.head_cfg["aggregate"] == "none":
