@@ -260,8 +260,9 @@ class PointSSD(PointDetector):
         seg, votes = self.seg_head(feat), self.vote_head(feat)
         m = min(int(self.head_cfg["candidates"]), points.shape[1])
         index = seg.detach().topk(m, dim=1).indices.transpose(1, 2).reshape(len(points), -1)   # class-major
-        centres = gather(xyz.contiguous(), index) + gather(votes.detach(), index)
-        agg = self.aggregation.group(xyz.contiguous(), feat, centres)
+        xyz = xyz.contiguous()
+        centres = gather(xyz, index) + gather(votes.detach(), index)
+        agg = self.aggregation.group(xyz, feat, centres)
         return dict(feat=feat, plug=plug, seg=seg, votes=votes, xyz=centres, cls=self.cls_head(agg),
                     reg=self.reg_head(agg), index=index)
 
