@@ -174,6 +174,27 @@ def test_stratified_sampling_is_exact_per_band():
     assert np.all(np.abs(np.bincount(band[idx], minlength=len(quota)) - quota) < 1)
 
 
+def test_range_weighted_sampling_draws_in_proportion_to_squared_range():
+    # one point of two kept: Efraimidis-Spirakis picks point i with probability w_i / sum(w),
+    # w = max(range, 5 m) ** 2: 400 / (100 + 400) = 0.8 for 20 m against 10 m; 1 m weighs as 5 m
+    rng = np.random.default_rng(0)
+    for ranges, p_second in (((10.0, 20.0), 0.8), ((1.0, 5.0), 0.5), ((30.0, 10.0), 0.1)):
+        pts = np.array([[r, 0.0, 0.0] for r in ranges], np.float32)
+        picks = np.array([sample_points(pts, 1, rng, rule="range_weighted")[0] for _ in range(4000)])
+        assert abs(picks.mean() - p_second) < 0.03, (ranges, picks.mean())
+
+
+def test_range_weighted_sampling_keeps_a_larger_share_of_far_points():
+    pts = _synthetic_frame(5000, seed=1)
+    rng_xy = np.hypot(pts[:, 0], pts[:, 1])
+    idx = sample_points(pts, 1000, np.random.default_rng(0), rule="range_weighted")
+    assert len(np.unique(idx)) == 1000
+    near, far = rng_xy < np.quantile(rng_xy, 0.25), rng_xy > np.quantile(rng_xy, 0.75)
+    kept = np.zeros(len(pts), bool)
+    kept[idx] = True
+    assert kept[far].mean() > 2 * kept[near].mean()          # uniform sampling: equal shares
+
+
 def test_sampling_option_reaches_the_scene_sets():
     assert build_dataset("simulated", "train", 1024, sampling="random").sampling == "random"
     assert SimulatedScenes("val", 1, 1024).sampling == "far"

@@ -26,6 +26,10 @@ view are kept; when there are more than ``num_points``:
   probability ``num_points / N``, at any range.
 - ``stratified``: the same share of every 10 m band of planar range (largest remainders), each
   band's points drawn at random: density proportional to the full frame's in every band, exactly.
+- ``range_weighted``: a weighted random subset without replacement, each point's weight its squared
+  planar range (at least ``RANGE_WEIGHT_MIN`` metres): a LiDAR's density falls about as the
+  square of the range, so far points are kept with a higher probability than near ones, smoothly
+  (no cliff), and a distant object keeps more of its few points than under ``stratified``.
 
 When there are fewer points than ``num_points``, all points are kept and random ones repeated.
 
@@ -47,7 +51,9 @@ __all__ = ["sample_points", "SimulatedScenes", "KittiScenes", "SPLIT_CODES", "FA
 #: Points beyond this planar range (metres) are always kept by :func:`sample_points` (rule ``far``).
 FAR_RANGE = 40.0
 #: Point-sampling rules of :func:`sample_points`.
-SAMPLINGS = ("far", "random", "stratified")
+SAMPLINGS = ("far", "random", "stratified", "range_weighted")
+#: Ranges below this (metres) weigh as this range under the ``range_weighted`` rule.
+RANGE_WEIGHT_MIN = 5.0
 #: Width (metres of planar range) of the bands of the ``stratified`` rule.
 BAND_WIDTH = 10.0
 #: Frame ``i`` of split ``s`` of the simulated set is ``simulate_frame((frame_seed, SPLIT_CODES[s], i))``.
@@ -62,8 +68,8 @@ def sample_points(points: np.ndarray, num_points: int, rng: np.random.Generator,
     More points than ``num_points``, by ``rule``: ``far``, the points at planar range ``>= far``
     (all of them, or a random ``far_fraction`` of the budget when they are more) plus a random
     subset of the near ones filling the rest; ``random``, a uniform random subset; ``stratified``,
-    the same share of every :data:`BAND_WIDTH` band of planar range. Fewer: every point once, then
-    random repeats.
+    the same share of every :data:`BAND_WIDTH` band of planar range; ``range_weighted``, a random
+    subset weighted by squared planar range. Fewer: every point once, then random repeats.
     """
     if rule not in SAMPLINGS:
         raise ValueError(f"sampling={rule!r}; choose one of {', '.join(SAMPLINGS)}")
@@ -77,6 +83,8 @@ def sample_points(points: np.ndarray, num_points: int, rng: np.random.Generator,
         choice = rng.choice(n, num_points, replace=False)
     elif rule == "stratified":
         choice = _stratified(np.hypot(points[:, 0], points[:, 1]), num_points, rng)
+    elif rule == "range_weighted":
+        choice = _range_weighted(np.hypot(points[:, 0], points[:, 1]), num_points, rng)
     else:
         choice = _far_first(np.hypot(points[:, 0], points[:, 1]), num_points, rng, far, far_fraction)
     return rng.permutation(choice).astype(np.int64)
@@ -101,6 +109,16 @@ def _stratified(range_xy: np.ndarray, num_points: int, rng: np.random.Generator)
     take[np.argsort(take - quota)[:num_points - take.sum()]] += 1      # largest remainders first
     return np.concatenate([rng.choice(np.flatnonzero(inverse == k), take[k], replace=False)
                            for k in range(len(bands))])
+
+
+def _range_weighted(range_xy: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    """``num_points`` indices into ``range_xy [N]`` (``N > num_points``) drawn without replacement
+    with weights ``max(range, RANGE_WEIGHT_MIN) ** 2`` (Efraimidis-Spirakis: the largest keys
+    ``log(u) / w``, ``u`` uniform)."""
+    w = np.maximum(range_xy, RANGE_WEIGHT_MIN) ** 2
+    with np.errstate(divide="ignore"):
+        keys = np.log(rng.random(len(w))) / w
+    return np.argpartition(-keys, num_points - 1)[:num_points]
 
 
 class _Scenes:

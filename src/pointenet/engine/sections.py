@@ -78,7 +78,7 @@ class DataSection(_Section):
     test_size: int | None = option(None, "synthetic and simulated sets: clouds or frames in test")
     val_fraction: float | None = option(None, "share of each class carved out of train when no val split is on disk (0.1); 0: no validation, best.pt is the last epoch")
     sampling: str | None = option(None, "folder: which rows of a file with more points, first or "
-                                    "random (first); simulated / kitti: far, random or stratified (far)")
+                                    "random (first); simulated / kitti: far, random, stratified or range_weighted (far)")
     columns: str | list | None = option(None, "folder: what the columns of headerless files hold: xyz, "
                                               "xyz+normals, xyz+rgb or a list of names")
     variant: str | None = option(None, "ScanObjectNN: PB_T50_RS, OBJ_BG or OBJ_ONLY")
