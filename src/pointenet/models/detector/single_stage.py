@@ -37,13 +37,17 @@ class-aware candidate sampling): a per-point class head (``ssd_seg``, the hard-t
 the point labels) and a per-point vote head (``ssd_vote``: smooth-L1 of the offset from a
 foreground point to its box's centre, metres, times ``vote_weight``); for each class, the
 ``candidates`` points of the frame with the best score of that class (so that the many points of
-cars do not crowd out pedestrians and cyclists); at each candidate's voted centre (point + vote, not
+cars do not crowd out pedestrians and cyclists; ``candidate_sampling``, below); at each candidate's voted centre (point + vote, not
 back-propagated) a multi-scale set-abstraction group of the backbone's point features
 (``vote_radii``, ``vote_nsamples``, ``vote_mlps``); the class and box heads above run on those
 aggregated features, each candidate's box coded against a mean-size box on its voted centre and
 labelled with its point's label. With ``aggregate: none`` every input point is a candidate and its
-own features predict its box (no vote head, no grouping). Not here: 3DSSD's F-FPS and IA-SSD's
-hierarchical instance-aware down-sampling (one candidate layer on the backbone's output).
+own features predict its box (no vote head, no grouping). ``candidate_sampling: fps`` spreads each
+class's candidates over its objects: farthest point sampling of the voted centres of the class's
+``candidate_pool * candidates`` best scoring points, starting from the best (3DSSD's F-FPS idea
+on voted centres; with ``topk`` the best points of a frame can all lie on its nearest cars).
+Not here: IA-SSD's hierarchical instance-aware down-sampling (one candidate layer on the
+backbone's output).
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ import torch
 import torch.nn.functional as F
 
 from ...ops import gather
+from ...ops.fps import farthest_point_sample
 from ...ops.boxes import box_corners, nms_rotated
 from ..registry import register_model
 from .backbone import SetAbstraction
@@ -64,11 +69,16 @@ from .targets import flat_box_index
 #: Options of the head (``head:``): hidden widths, labels, losses, inference.
 SSD_DEFAULTS = dict(head_dims=(128, 128), gt_margin=0.2, focal_alpha=0.25, focal_gamma=2.0, reg_weight=1.0,
                     corner_weight=1.0, beta=1.0 / 9.0, pre_nms=1024, score_thresh=0.05, nms_thresh=0.1,
-                    max_detections=100, aggregate="none", candidates=128, vote_radii=(1.6, 3.2),
-                    vote_nsamples=(16, 32), vote_mlps=((64, 128), (64, 128)), vote_weight=1.0)
+                    max_detections=100, aggregate="none", candidates=128, candidate_sampling="topk",
+                    candidate_pool=4, vote_radii=(1.6, 3.2), vote_nsamples=(16, 32),
+                    vote_mlps=((64, 128), (64, 128)), vote_weight=1.0)
 #: Where the box heads look (``head.aggregate``): each point's own features (``none``), or the
 #: features grouped around the voted centres of the best scoring candidate points (``vote``).
 AGGREGATES = ("none", "vote")
+#: How each class's candidates are chosen (``head.candidate_sampling``): its ``candidates`` best
+#: scoring points (``topk``), or farthest point sampling of the voted centres of its
+#: ``candidate_pool * candidates`` best scoring points (``fps``: spread over the objects).
+CANDIDATE_SAMPLINGS = ("topk", "fps")
 
 
 # ---------------------------------------------------------------------------------- targets
@@ -229,6 +239,9 @@ class PointSSD(PointDetector):
         c, k = self.head_cfg, len(self.classes)
         if c["aggregate"] not in AGGREGATES:
             raise ValueError(f"unknown head.aggregate {c['aggregate']!r}; choose one of {AGGREGATES}")
+        if c["candidate_sampling"] not in CANDIDATE_SAMPLINGS:
+            raise ValueError(f"unknown head.candidate_sampling {c['candidate_sampling']!r}; "
+                             f"choose one of {CANDIDATE_SAMPLINGS}")
         hidden, box_dim = list(c["head_dims"]), self.feature_dim
         if c["aggregate"] == "vote":
             self.seg_head = class_head(self.feature_dim, hidden, k)
@@ -258,13 +271,28 @@ class PointSSD(PointDetector):
             return dict(feat=feat, plug=plug, seg=cls, votes=None, xyz=xyz, cls=cls, reg=self.reg_head(feat),
                         index=None)
         seg, votes = self.seg_head(feat), self.vote_head(feat)
-        m = min(int(self.head_cfg["candidates"]), points.shape[1])
-        index = seg.detach().topk(m, dim=1).indices.transpose(1, 2).reshape(len(points), -1)   # class-major
         xyz = xyz.contiguous()
-        centres = gather(xyz, index) + gather(votes.detach(), index)
+        voted = xyz + votes.detach()
+        index = self.candidates(seg.detach(), voted)
+        centres = gather(voted, index)
         agg = self.aggregation.group(xyz, feat, centres)
         return dict(feat=feat, plug=plug, seg=seg, votes=votes, xyz=centres, cls=self.cls_head(agg),
                     reg=self.reg_head(agg), index=index)
+
+    def candidates(self, seg: torch.Tensor, voted: torch.Tensor) -> torch.Tensor:
+        """Each class's candidate points, class-major: ``seg [B, N, K]`` (per-point class logits),
+        ``voted [B, N, 3]`` (voted centres) -> indices ``[B, K * M]`` into ``N``, ``M =
+        min(candidates, N)``; by ``head.candidate_sampling`` (:data:`CANDIDATE_SAMPLINGS`)."""
+        c, n = self.head_cfg, seg.shape[1]
+        m = min(int(c["candidates"]), n)
+        if c["candidate_sampling"] == "topk":
+            return seg.topk(m, dim=1).indices.transpose(1, 2).reshape(len(seg), -1)
+        pool = seg.topk(min(m * int(c["candidate_pool"]), n), dim=1).indices      # [B, P, K], best first
+        picks = []
+        for k in range(seg.shape[2]):
+            idx = pool[..., k].contiguous()
+            picks.append(torch.gather(idx, 1, farthest_point_sample(gather(voted, idx), m)))  # from the best
+        return torch.cat(picks, 1)
 
     def _train_forward(self, points, gt_boxes, gt_labels) -> dict:
         h = self.head(points)
