@@ -1,14 +1,16 @@
 """A trained detector's inference options scored on a labelled split, without retraining: the
 proposal NMS threshold and count, the final NMS, the detection cap.
 
-    python scripts/det_inference_sweep.py CHECKPOINT [--split val] [--frames N] [--json]
-        [--set rpn.nms_test=0.7,rpn.post_nms_test=100 --set rcnn.max_detections=100 ...]
+    python scripts/det_inference_sweep.py CHECKPOINT [--split val] [--frames N] [--sampling RULE]
+        [--json] [--set rpn.nms_test=0.7,rpn.post_nms_test=100 --set rcnn.max_detections=100 ...]
 
 Each ``--set`` is one row: comma-separated ``SECTION.KEY=VALUE`` overrides of the model's
 inference options (``rpn`` / ``rcnn`` for PointRCNN, ``head`` for the single stage; values read as
 YAML); the first row is always the checkpoint's own options. Frames: the checkpoint's own
 ``--split`` (``data`` section of its config; default ``val``, so that the choice is made without
-the test split), the first ``--frames`` of them (default all). Prints 3D AP_R40 (Car easy /
+the test split), the first ``--frames`` of them (default all), their points chosen by the
+checkpoint's ``data.sampling`` rule or by ``--sampling`` (``far``, ``random``, ``stratified``,
+``range_weighted``: which 8,192 of a frame's points the detector sees). Prints 3D AP_R40 (Car easy /
 moderate / hard, Pedestrian and Cyclist moderate, mean moderate) and seconds per frame per row;
 ``--json`` gives every scalar metric of ``pointenet.tasks.detection.evaluate`` (BEV, by range).
 The options are read at every forward pass, so one loaded model serves every row.
@@ -81,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, help="the first N frames of the split (default: all)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE[,...]",
                    help="one row of overrides (repeat for more rows)")
+    p.add_argument("--sampling", help="the frames' point-sampling rule (default: the checkpoint's)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     import torch
@@ -91,7 +94,10 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = [{}] + [parse_row(s) for s in a.set]
     model, ckpt, _ = open_model(a.checkpoint)
-    ds = build_split(ckpt["config"], a.split, None)
+    config = ckpt["config"]
+    if a.sampling:
+        config = {**config, "data": {**config["data"], "sampling": a.sampling}}
+    ds = build_split(config, a.split, None)
     if a.frames:
         ds = Subset(ds, range(min(a.frames, len(ds))))
     torch.manual_seed(0)
@@ -99,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         print(json.dumps(res))
         return 0
-    print(f"{len(ds)} {a.split} frames, 3D AP_R40\n")
+    print(f"{len(ds)} {a.split} frames ({config['data'].get('sampling')} sampling), 3D AP_R40\n")
     print("| options | Car easy | Car mod. | Car hard | Ped. mod. | Cyc. mod. | mean mod. | s / frame |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in res:
