@@ -28,7 +28,8 @@ fi
 # The pilot's frame size and test-time proposal NMS (the presets' values when it ran).
 BUDGET+=(data.num_points=4096 model.num_points=4096 model.rpn.nms_test=0.85)
 # Every row starts from BASE, PointRCNN's rules (the det-sim presets' values before the pilot), and
-# changes what its name says; the last row changes them all to the det-sim presets' values now.
+# changes what its name says; the last row changes them all to the det-sim presets' values when the
+# pilot ran (the presets now sample points with data.sampling=range_weighted).
 BASE="train.schedule_per=epoch train.warmup_epochs=0 train.grad_clip=null model.rpn.beta=1.0"
 BASE="$BASE model.box_coder=bin model.head_norm=bn model.rpn.proposal_nms=per_class data.sampling=far"
 STEP="train.schedule_per=step train.warmup_epochs=0.5"

@@ -14,7 +14,7 @@ from pointenet.engine.checkpoint import open_model, shipped_models
 
 CARD = Path(__file__).resolve().parents[1] / "docs" / "model-cards" / "det-sim.md"
 #: Car 3D AP_R40 moderate of the shipped model on the 8 frames of ``write_simulated_kitti(ROOT, 8,
-#: seed=11)`` (70 cars) must stay above this (measured: 62.3; with 8 frames R40 moves in steps of
+#: seed=11)`` (70 cars) must stay above this (measured: 76.9; with 8 frames R40 moves in steps of
 #: 2.5). A broken checkpoint, box conversion, calibration or point sampling gives ~0.
 SHIPPED_MIN_CAR_MOD = 30.0
 
@@ -27,7 +27,7 @@ def test_shipped_det_sim_is_the_card_s_model():
     assert ckpt["task"] == "detection" and list(ckpt["classes"]) == ["Car", "Pedestrian", "Cyclist"]
     assert ckpt["model_config"]["name"] == "pointrcnn"
     assert ckpt["model_config"]["rpn"]["proposal_nms"] == "per_class"
-    assert cfg["data"]["train_size"] == 1000 and cfg["data"]["sampling"] == "stratified"
+    assert cfg["data"]["train_size"] == 1000 and cfg["data"]["sampling"] == "range_weighted"
     assert cfg["train"]["schedule_per"] == "step" and cfg["train"]["grad_clip"] == 10
     card = CARD.read_text()
     assert f"{cfg['train']['epochs']} epochs" in card and f"{sum(p.numel() for p in model.parameters()):,}" in card

@@ -47,7 +47,7 @@ data:
   val_size: 100
   test_size: 300
   frame_seed: 0
-  sampling: stratified # points kept per frame: stratified (by range, no density cliff), far (PointRCNN) or random
+  sampling: range_weighted # points kept per frame: range_weighted (weight: squared range; no cliff), stratified (by range band), far (PointRCNN) or random
   cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
 train:
   epochs: 10
