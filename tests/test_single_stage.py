@@ -241,9 +241,10 @@ def test_overfits_one_synthetic_frame():
     """200 Adam steps on one frame (two cars, a pedestrian, an ignored van): the loss falls by more
     than 10x and the three best detections not on the van (which the labels ignore, so a Car box
     there is not an error) are the three objects, each with its class and a 3D IoU above 0.4 (so
-    built: 0.77-0.94 at two threads; one thread's rounding gives 0.90 / 0.83 / 0.49). Not asserted for ``aggregate: vote``: its
-    24 Car candidates can all land on one car (a per-class top-k has no spatial spread), and
-    whether the second car gets one depends on the thread count's rounding."""
+    built: 0.77-0.94 at two threads; one thread's rounding gives 0.90 / 0.83 / 0.49). Not
+    asserted for ``aggregate: vote``: its 24 Car candidates can all land on one car (a per-class
+    top-k has no spatial spread), and whether the second car gets one depends on the thread
+    count's rounding."""
     model = tiny()
     pts, boxes, labels = synthetic_frame(0)
     opt = torch.optim.Adam(model.parameters(), lr=0.01)
