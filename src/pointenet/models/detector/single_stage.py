@@ -43,10 +43,10 @@ of the backbone's point features (``vote_radii``, ``vote_nsamples``, ``vote_mlps
 and box heads above run on those aggregated features, each candidate's box coded against a
 mean-size box on its voted centre and labelled with its point's label. With ``aggregate: none``
 every input point is a candidate and its own features predict its box (no vote head, no
-grouping). ``candidate_sampling: fps`` spreads each class's candidates over its objects: farthest point sampling of the voted centres of the class's
-``candidate_pool * candidates`` best scoring points, starting from the best (3DSSD's F-FPS idea
-on voted centres; with ``topk`` the best points of a frame can all lie on its nearest cars).
-Not here: IA-SSD's hierarchical instance-aware down-sampling (one candidate layer on the
+grouping). ``candidate_sampling: fps`` spreads each class's candidates over its objects:
+farthest point sampling of the voted centres of the class's ``candidate_pool * candidates`` best
+scoring points, starting from the best (3DSSD's F-FPS idea on voted centres; with ``topk`` the
+best points of a frame can all lie on its nearest cars). Not here: IA-SSD's hierarchical instance-aware down-sampling (one candidate layer on the
 backbone's output).
 """
 
