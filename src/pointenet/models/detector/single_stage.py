@@ -46,8 +46,8 @@ every input point is a candidate and its own features predict its box (no vote h
 grouping). ``candidate_sampling: fps`` spreads each class's candidates over its objects:
 farthest point sampling of the voted centres of the class's ``candidate_pool * candidates`` best
 scoring points, starting from the best (3DSSD's F-FPS idea on voted centres; with ``topk`` the
-best points of a frame can all lie on its nearest cars). Not here: IA-SSD's hierarchical instance-aware down-sampling (one candidate layer on the
-backbone's output).
+best points of a frame can all lie on its nearest cars). Not here: IA-SSD's hierarchical
+instance-aware down-sampling (one candidate layer on the backbone's output).
 """
 
 from __future__ import annotations
