@@ -341,6 +341,28 @@ def test_residual_coder_round_trip(sincos):
         coder.encode(boxes, torch.zeros(100, 7, dtype=torch.float64))
 
 
+@pytest.mark.parametrize("sincos", [False, True])
+def test_residual_coder_symmetric_heading_codes_the_yaw_modulo_pi(sincos):
+    gen = np.random.default_rng(8)
+    boxes, anchors = t(random_3d(100, gen, spread=20.0)), t(random_3d(100, gen, spread=20.0))
+    coder = ResidualCoder(encode_angle_by_sincos=sincos, symmetric_heading=True)
+    codes = coder.encode(boxes, anchors)
+    turned = torch.cat([boxes[:, :6], boxes[:, 6:] + math.pi], 1)
+    assert torch.allclose(coder.encode(turned, anchors), codes, atol=1e-10)   # a box and its half turn: one code
+    back = coder.decode(codes, anchors)
+    assert torch.allclose(back[:, :6], boxes[:, :6], atol=1e-10)
+    assert torch.allclose(limit_period(back[:, 6] - boxes[:, 6], 0.5, math.pi), torch.zeros(100, dtype=torch.float64),
+                          atol=1e-10)
+    assert ((back[:, 6] - anchors[:, 6]).abs() <= math.pi / 2 + 1e-10).all()  # the yaw nearest the anchor's
+    # hand values against a yaw-0 anchor: yaw 3 pi / 4 is the axis at -pi / 4
+    anchor = t(np.array([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]]))
+    box = t(np.array([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.75 * math.pi]]))
+    want = [math.cos(1.5 * math.pi) - 1.0, math.sin(1.5 * math.pi)] if sincos else [-0.25 * math.pi]
+    code = coder.encode(box, anchor)
+    assert torch.allclose(code[0, 6:], t(np.array(want)), atol=1e-12)
+    assert math.isclose(float(coder.decode(code, anchor)[0, 6]), -0.25 * math.pi, abs_tol=1e-12)
+
+
 def perfect_prediction(coder: BinBasedCoder, targets: dict, gen: torch.Generator) -> torch.Tensor:
     n = targets["x_bin"].shape[0]
     K, H = coder.num_loc_bin, coder.num_heading_bin

@@ -17,7 +17,7 @@ from pointenet.models import create_model, load_preset
 from pointenet.models.detector import (MEAN_SIZES, PointSSD, ResidualCoder, centreness, nms_per_class,
                                        point_boxes, soft_focal_loss)
 from pointenet.models.detector.backbone import SetAbstraction
-from pointenet.models.detector.single_stage import class_targets, ssd_loss, vote_loss
+from pointenet.models.detector.single_stage import class_targets, corner_loss, ssd_loss, vote_loss
 from pointenet.nn.dse import focal_loss
 from pointenet.ops.boxes import iou_3d
 from pointenet.tasks import detection as T
@@ -123,6 +123,23 @@ def test_residual_code_round_trip_and_vote():
     diag = math.hypot(*MEAN_SIZES["Car"][:2])
     vote = torch.cat([code[:, :2] * diag, code[:, 2:3] * MEAN_SIZES["Car"][2]], 1)
     assert torch.allclose(pts + vote, boxes[:, :3], atol=1e-9)
+
+
+def test_axis_heading_corner_loss_takes_the_nearer_of_the_box_and_its_half_turn():
+    gt = BOXES[:3].double()
+    turned = torch.cat([gt[:, :6], gt[:, 6:] + math.pi], 1)
+    assert corner_loss(turned, gt, symmetric=True) == 0.0
+    # the full heading: each corner of the half turn lies across the box, at the BEV diagonal
+    diag = torch.hypot(gt[:, 3], gt[:, 4])
+    want = torch.where(diag > 1.0, diag - 0.5, 0.5 * diag ** 2).mean()       # smooth-L1, beta 1
+    assert torch.allclose(corner_loss(turned, gt), want)
+    shifted = torch.cat([gt[:, :1] + 0.3, gt[:, 1:]], 1)                      # a shift: both alike
+    assert torch.allclose(corner_loss(shifted, gt, symmetric=True), corner_loss(shifted, gt))
+    assert torch.allclose(corner_loss(shifted, gt), torch.tensor(0.5 * 0.3 ** 2, dtype=torch.float64))
+    assert tiny(head=dict(TINY["head"], heading="axis")).coder.symmetric_heading
+    assert not tiny().coder.symmetric_heading
+    with pytest.raises(ValueError, match="heading"):
+        tiny(head=dict(TINY["head"], heading="half"))
 
 
 def test_classification_targets_are_the_centreness_of_each_vote():

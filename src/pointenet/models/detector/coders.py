@@ -33,12 +33,19 @@ class ResidualCoder:
     ``encode_angle_by_sincos``, the pair ``(cos yaw - cos ra, sin yaw - sin ra)`` (``code_size``
     8; decoding then returns yaw in ``(-pi, pi]``). Box sizes are floored at 1e-5 before the log.
 
+    With ``symmetric_heading`` the yaw is coded modulo ``pi`` (a box and its half turn are the same
+    box; a symmetric object gives no cue to tell them apart, and regressing both directions of one
+    axis averages them into no direction): the sin / cos pair is that of twice the yaw,
+    ``(cos 2yaw - cos 2ra, sin 2yaw - sin 2ra)``, and the plain difference is folded into
+    ``[-pi/2, pi/2)``; decoding returns a yaw within ``pi/2`` of the reference's.
+
     For point-based detectors, :meth:`anchors_from_points` builds reference boxes from points and a
     mean size.
     """
 
-    def __init__(self, encode_angle_by_sincos: bool = False):
+    def __init__(self, encode_angle_by_sincos: bool = False, symmetric_heading: bool = False):
         self.encode_angle_by_sincos = encode_angle_by_sincos
+        self.symmetric_heading = symmetric_heading
 
     @property
     def code_size(self) -> int:
@@ -77,7 +84,10 @@ class ResidualCoder:
         codes = [(x - xa) / diag, (y - ya) / diag, (z - za) / ha,
                  *torch.log(size / torch.stack([la, wa, ha], -1)).unbind(-1)]
         if self.encode_angle_by_sincos:
-            codes += [torch.cos(r) - torch.cos(ra), torch.sin(r) - torch.sin(ra)]
+            f = 2.0 if self.symmetric_heading else 1.0
+            codes += [torch.cos(f * r) - torch.cos(f * ra), torch.sin(f * r) - torch.sin(f * ra)]
+        elif self.symmetric_heading:
+            codes.append(limit_period(r - ra, 0.5, math.pi))
         else:
             codes.append(r - ra)
         return torch.stack(torch.broadcast_tensors(*codes), -1)
@@ -99,7 +109,10 @@ class ResidualCoder:
         diag = torch.sqrt(la ** 2 + wa ** 2)
         xt, yt, zt, lt, wt, ht = codes[..., :6].unbind(-1)
         if self.encode_angle_by_sincos:
-            r = torch.atan2(codes[..., 7] + torch.sin(ra), codes[..., 6] + torch.cos(ra))
+            f = 2.0 if self.symmetric_heading else 1.0
+            r = torch.atan2(codes[..., 7] + torch.sin(f * ra), codes[..., 6] + torch.cos(f * ra)) / f
+            if self.symmetric_heading:  # 2 yaw is known modulo 2 pi: the yaw nearest the reference's
+                r = ra + limit_period(r - ra, 0.5, math.pi)
         else:
             r = codes[..., 6] + ra
         parts = [xt * diag + xa, yt * diag + ya, zt * ha + za,

@@ -15,7 +15,9 @@ either on every point or on the features grouped around the voted centres of can
    sin / cos heading) against a box of the class's mean size and yaw 0 on the point: its first
    three entries are the **vote**, the offset from the point to the object centre (over the mean
    size's BEV diagonal, and height), then the log sizes over the mean size and
-   ``(cos yaw - 1, sin yaw)``. The voted centre of a point is its decoded box centre.
+   ``(cos yaw - 1, sin yaw)``, or with ``head.heading: axis`` those of twice the yaw (the yaw
+   modulo pi: :data:`HEADINGS`; the corner loss then measures to the nearer of the box and its
+   half turn). The voted centre of a point is its decoded box centre.
 3. **Centre-ness-aware confidence** (3DSSD): the classification target of a foreground point is
    *set to* the centre-ness of its voted centre in its ground-truth box (:func:`centreness`, 0 when
    the vote leaves the box), 0 for background; the class score therefore ranks points by how
@@ -52,6 +54,8 @@ instance-aware down-sampling (one candidate layer on the backbone's output).
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -71,7 +75,7 @@ SSD_DEFAULTS = dict(head_dims=(128, 128), gt_margin=0.2, focal_alpha=0.25, focal
                     corner_weight=1.0, beta=1.0 / 9.0, pre_nms=1024, score_thresh=0.05, nms_thresh=0.1,
                     max_detections=100, aggregate="none", candidates=128, candidate_sampling="topk",
                     candidate_pool=4, vote_radii=(1.6, 3.2), vote_nsamples=(16, 32),
-                    vote_mlps=((64, 128), (64, 128)), vote_weight=1.0)
+                    vote_mlps=((64, 128), (64, 128)), vote_weight=1.0, heading="full")
 #: Where the box heads look (``head.aggregate``): each point's own features (``none``), or the
 #: features grouped around the voted centres of the best scoring candidate points (``vote``).
 AGGREGATES = ("none", "vote")
@@ -79,6 +83,11 @@ AGGREGATES = ("none", "vote")
 #: scoring points (``topk``), or farthest point sampling of the voted centres of its
 #: ``candidate_pool * candidates`` best scoring points (``fps``: spread over the objects).
 CANDIDATE_SAMPLINGS = ("topk", "fps")
+#: What the box code's heading holds (``head.heading``): the yaw over a full turn (``full``), or
+#: modulo a half turn (``axis``: :class:`~.coders.ResidualCoder`'s ``symmetric_heading``; a box
+#: and its half turn are the same box for the 3D IoU, and a front / back symmetric object gives no
+#: cue to tell them apart).
+HEADINGS = ("full", "axis")
 
 
 # ---------------------------------------------------------------------------------- targets
@@ -124,10 +133,15 @@ def soft_focal_loss(logits: torch.Tensor, targets: torch.Tensor, gamma: float = 
     return loss * torch.where(t > 0, alpha, 1.0 - alpha)
 
 
-def corner_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+def corner_loss(pred: torch.Tensor, gt: torch.Tensor, symmetric: bool = False) -> torch.Tensor:
     """Mean smooth-L1 (beta 1) of the distances between the eight corners of ``pred`` and ``gt``
-    boxes ``[F, 7]`` (the heading is regressed in full, so no 180-degree folding)."""
-    d = (box_corners(pred) - box_corners(gt)).norm(dim=-1)
+    boxes ``[F, 7]``; ``symmetric``: to the nearer of ``gt`` and its half turn, corner by corner
+    (for a heading coded modulo pi), else to ``gt`` (the heading regressed in full)."""
+    pc = box_corners(pred)
+    d = (pc - box_corners(gt)).norm(dim=-1)
+    if symmetric:
+        turned = torch.cat([gt[:, :6], gt[:, 6:] + math.pi], 1)
+        d = torch.minimum(d, (pc - box_corners(turned)).norm(dim=-1))
     return F.smooth_l1_loss(d, torch.zeros_like(d), beta=1.0)
 
 
@@ -169,7 +183,7 @@ def ssd_loss(coder: ResidualCoder, mean_sizes: torch.Tensor, cfg: dict, xyz, cls
             t = centreness(pred[:, :3], boxes).to(cls.dtype)      # at the voted centres
         code = coder.encode(boxes, coder.anchors_from_points(xyz[b, i], mean)).to(reg.dtype)
         reg_loss = F.smooth_l1_loss(reg[b, i], code, beta=cfg["beta"], reduction="none").sum(1).mean()
-        corners = corner_loss(pred, boxes)
+        corners = corner_loss(pred, boxes, coder.symmetric_heading)
     else:
         t = cls.new_zeros(0)
         reg_loss = corners = reg.sum() * 0.0
@@ -235,8 +249,10 @@ class PointSSD(PointDetector):
         super().__init__(classes, mean_sizes, in_channels, num_points, plugin)
         self.head_cfg = _merged(SSD_DEFAULTS, head, "head")
         self._build_features(backbone, plugin, plugin_size, plugin_args, plugin_weight)
-        self.coder = ResidualCoder(encode_angle_by_sincos=True)
         c, k = self.head_cfg, len(self.classes)
+        if c["heading"] not in HEADINGS:
+            raise ValueError(f"unknown head.heading {c['heading']!r}; choose one of {HEADINGS}")
+        self.coder = ResidualCoder(encode_angle_by_sincos=True, symmetric_heading=c["heading"] == "axis")
         if c["aggregate"] not in AGGREGATES:
             raise ValueError(f"unknown head.aggregate {c['aggregate']!r}; choose one of {AGGREGATES}")
         if c["candidate_sampling"] not in CANDIDATE_SAMPLINGS:
