@@ -8,7 +8,7 @@
 #     SEEDS    train.seed values, space separated   (default "0 1 2")
 #     PRESETS  space separated preset names         (default: the rows below; "" = default)
 #     EXTRA    key=value overrides given to every run, e.g. train.epochs=10 (the presets'
-#              defaults are the benchmark: 1,000 / 100 / 300 frames, 8 epochs)
+#              defaults are the benchmark: 1,000 / 100 / 300 frames, 5 epochs)
 #
 # Default rows, the cheaper single-stage detector (point-ssd) first:
 #   det-sim-ssd                       PointSSD alone

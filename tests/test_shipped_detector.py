@@ -14,7 +14,7 @@ from pointenet.engine.checkpoint import open_model, shipped_models
 
 CARD = Path(__file__).resolve().parents[1] / "docs" / "model-cards" / "det-sim.md"
 #: Car 3D AP_R40 moderate of the shipped model on the 8 frames of ``write_simulated_kitti(ROOT, 8,
-#: seed=11)`` (70 cars) must stay above this (measured: 76.9; with 8 frames R40 moves in steps of
+#: seed=11)`` (70 cars) must stay above this (measured: 74.6; with 8 frames R40 moves in steps of
 #: 2.5). A broken checkpoint, box conversion, calibration or point sampling gives ~0.
 SHIPPED_MIN_CAR_MOD = 30.0
 

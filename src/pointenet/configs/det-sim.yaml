@@ -49,7 +49,7 @@ data:
   sampling: range_weighted # points kept per frame: range_weighted (weight: squared range; no cliff), stratified (by range band), far (PointRCNN) or random
   cache: auto          # generated frames are kept in ~/.cache/pointenet/simulated
 train:
-  epochs: 10
+  epochs: 5
   batch_size: 2
   optimizer: adamw
   lr: 0.003
