@@ -76,9 +76,17 @@ def refine_reg_loss(residual: ResidualCoder, cfg: dict, code: torch.Tensor, rois
     target = residual.encode(local, anchor)
     loss = F.smooth_l1_loss(code, target, beta=cfg["beta"], reduction="none").sum(1).mean()
     if cfg["corner_weight"] > 0:
-        pred = residual.decode(code, anchor)
-        pc, gc = box_corners(pred), box_corners(local)
-        flipped = box_corners(torch.cat([local[:, :6], local[:, 6:] + math.pi], 1))
-        d = torch.minimum((pc - gc).norm(dim=-1), (pc - flipped).norm(dim=-1))
-        loss = loss + cfg["corner_weight"] * F.smooth_l1_loss(d, torch.zeros_like(d), beta=1.0).mean()
+        loss = loss + cfg["corner_weight"] * corner_loss(residual.decode(code, anchor), local, symmetric=True)
     return loss
+
+
+def corner_loss(pred: torch.Tensor, gt: torch.Tensor, symmetric: bool = False) -> torch.Tensor:
+    """Mean smooth-L1 (beta 1) of the distances between the eight corners of ``pred`` and ``gt``
+    boxes ``[F, 7]``; ``symmetric``: to the nearer of ``gt`` and its half turn, corner by corner
+    (a heading known modulo pi), else to ``gt`` (the heading regressed in full)."""
+    pc = box_corners(pred)
+    d = (pc - box_corners(gt)).norm(dim=-1)
+    if symmetric:
+        turned = torch.cat([gt[:, :6], gt[:, 6:] + math.pi], 1)
+        d = torch.minimum(d, (pc - box_corners(turned)).norm(dim=-1))
+    return F.smooth_l1_loss(d, torch.zeros_like(d), beta=1.0)

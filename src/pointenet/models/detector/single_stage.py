@@ -54,19 +54,18 @@ instance-aware down-sampling (one candidate layer on the backbone's output).
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 
 from ...ops import gather
 from ...ops.fps import farthest_point_sample
-from ...ops.boxes import box_corners, nms_rotated
+from ...ops.boxes import nms_rotated
 from ..registry import register_model
 from .backbone import SetAbstraction
 from .blocks import class_head, mlp_head
 from .canonical import canonical_transform
 from .coders import ResidualCoder
+from .losses import corner_loss
 from .detector import CLASSES, PointDetector, _merged, point_boxes
 from .targets import flat_box_index
 
@@ -131,18 +130,6 @@ def soft_focal_loss(logits: torch.Tensor, targets: torch.Tensor, gamma: float = 
     if alpha is None or alpha < 0:
         return loss
     return loss * torch.where(t > 0, alpha, 1.0 - alpha)
-
-
-def corner_loss(pred: torch.Tensor, gt: torch.Tensor, symmetric: bool = False) -> torch.Tensor:
-    """Mean smooth-L1 (beta 1) of the distances between the eight corners of ``pred`` and ``gt``
-    boxes ``[F, 7]``; ``symmetric``: to the nearer of ``gt`` and its half turn, corner by corner
-    (for a heading coded modulo pi), else to ``gt`` (the heading regressed in full)."""
-    pc = box_corners(pred)
-    d = (pc - box_corners(gt)).norm(dim=-1)
-    if symmetric:
-        turned = torch.cat([gt[:, :6], gt[:, 6:] + math.pi], 1)
-        d = torch.minimum(d, (pc - box_corners(turned)).norm(dim=-1))
-    return F.smooth_l1_loss(d, torch.zeros_like(d), beta=1.0)
 
 
 def focal_class_loss(cls: torch.Tensor, fg: torch.Tensor, pcls: torch.Tensor, fg_target: torch.Tensor,
