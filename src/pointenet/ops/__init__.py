@@ -7,14 +7,14 @@ Conventions: coordinates ``[B, N, 3]``, features channels-last ``[B, N, C]``, ne
 from .fps import farthest_point_sample
 from .gather import gather
 from .geometry import local_covariance, normal_curvature, sym3_eigh
-from .grouping import ball_query, group_points
+from .grouping import ball_query, group_points, spread_ball_query
 from .interpolate import three_nn_interpolate
 from .knn import knn, square_distance
 from .pose import pose, pose_difference, pose_factors, pose_table
 
 __all__ = ["farthest_point_sample", "gather", "knn", "square_distance", "local_covariance",
            "normal_curvature", "sym3_eigh", "pose", "pose_difference", "pose_factors", "pose_table", "three_nn_interpolate",
-           "ball_query", "group_points"]
+           "ball_query", "group_points", "spread_ball_query"]
 
 from .boxes import (bev_corners, bev_iou, bev_iou_aligned, box_corners, enlarge_boxes, iou_3d,  # noqa: E402
                     iou_3d_aligned, limit_period, nms_rotated, points_in_boxes, points_in_boxes_index)

@@ -6,7 +6,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ...ops import ball_query, farthest_point_sample, gather, group_points, knn, three_nn_interpolate
+from ...ops import (ball_query, farthest_point_sample, gather, group_points, knn, spread_ball_query,
+                    three_nn_interpolate)
 from .blocks import shared_mlp
 
 #: PointRCNN's backbone (16,384 input points).
@@ -24,11 +25,20 @@ class SetAbstraction(nn.Module):
     kNN group of ``nsample`` points (offsets divided by the radius, concatenated with the
     neighbours' features), shared MLP, max-pool; the scales' outputs concatenated.
 
+    ``pool`` 0 (default): each group holds the ``nsample`` nearest points within the radius
+    (:func:`~pointenet.ops.grouping.ball_query`); ``pool`` P > 0: ``nsample`` points spread over
+    those of the ``max(P, nsample)`` nearest within the radius
+    (:func:`~pointenet.ops.grouping.spread_ball_query`), so that a dense object's group reaches
+    across it.
+
     Shapes: ``xyz [B, N, 3]``, ``feat [B, N, C] | None`` -> ``(xyz [B, npoint, 3], [B, npoint, out_dim])``.
     """
 
-    def __init__(self, in_dim: int, npoint: int, radii, nsamples, mlps):
+    def __init__(self, in_dim: int, npoint: int, radii, nsamples, mlps, pool: int = 0):
         super().__init__()
+        if pool < 0:
+            raise ValueError(f"pool must be 0 (nearest neighbours) or positive, got {pool}")
+        self.pool = int(pool)
         if not len(radii) == len(nsamples) == len(mlps):
             raise ValueError("a set-abstraction level needs as many radii, nsamples and mlps (one per scale)")
         self.npoint, self.radii, self.nsamples = int(npoint), [float(r) for r in radii], [int(k) for k in nsamples]
@@ -45,10 +55,11 @@ class SetAbstraction(nn.Module):
     def group(self, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor) -> torch.Tensor:
         """The level's features at given ``centres [B, S, 3]`` (any points, not only FPS's):
         ``xyz [B, N, 3]``, ``feat [B, N, C] | None`` -> ``[B, S, out_dim]``."""
-        d2, idx = knn(centres, xyz, max(self.nsamples))
+        d2, idx = knn(centres, xyz, min(max(self.pool, *self.nsamples), xyz.shape[1]))
+        select = spread_ball_query if self.pool else ball_query
         outs = []
         for r, k, mlp in zip(self.radii, self.nsamples, self.mlps):
-            x = group_points(xyz, feat, centres, ball_query(d2, idx, r, k), r)
+            x = group_points(xyz, feat, centres, select(d2, idx, r, k), r)
             outs.append(mlp(x).max(2).values)
         return torch.cat(outs, -1)
 

@@ -41,7 +41,10 @@ foreground point to its box's centre, metres, times ``vote_weight``); for each c
 ``candidates`` points of the frame with the best score of that class (so that the many points of
 cars do not crowd out pedestrians and cyclists; ``candidate_sampling``, below); at each
 candidate's voted centre (point + vote, not back-propagated) a multi-scale set-abstraction group
-of the backbone's point features (``vote_radii``, ``vote_nsamples``, ``vote_mlps``); the class
+of the backbone's point features (``vote_radii``, ``vote_nsamples``, ``vote_mlps``; with
+``vote_pool`` P > 0 each group's points are spread over those of the P nearest within the radius,
+:func:`~pointenet.ops.grouping.spread_ball_query`, instead of the ``vote_nsamples`` nearest, which
+on a dense car are a patch of one side of it); the class
 and box heads above run on those aggregated features, each candidate's box coded against a
 mean-size box on its voted centre and labelled with its point's label. With ``aggregate: none``
 every input point is a candidate and its own features predict its box (no vote head, no
@@ -74,7 +77,7 @@ SSD_DEFAULTS = dict(head_dims=(128, 128), gt_margin=0.2, focal_alpha=0.25, focal
                     corner_weight=1.0, beta=1.0 / 9.0, pre_nms=1024, score_thresh=0.05, nms_thresh=0.1,
                     max_detections=100, aggregate="none", candidates=128, candidate_sampling="topk",
                     candidate_pool=4, vote_radii=(1.6, 3.2), vote_nsamples=(16, 32),
-                    vote_mlps=((64, 128), (64, 128)), vote_weight=1.0, heading="full")
+                    vote_mlps=((64, 128), (64, 128)), vote_pool=0, vote_weight=1.0, heading="full")
 #: Where the box heads look (``head.aggregate``): each point's own features (``none``), or the
 #: features grouped around the voted centres of the best scoring candidate points (``vote``).
 AGGREGATES = ("none", "vote")
@@ -250,7 +253,7 @@ class PointSSD(PointDetector):
             self.seg_head = class_head(self.feature_dim, hidden, k)
             self.vote_head = mlp_head(self.feature_dim, hidden, 3)
             self.aggregation = SetAbstraction(self.feature_dim, c["candidates"], c["vote_radii"], c["vote_nsamples"],
-                                              c["vote_mlps"])
+                                              c["vote_mlps"], int(c["vote_pool"]))
             box_dim = self.aggregation.out_dim
         self.cls_head = class_head(box_dim, hidden, k)
         self.reg_head = mlp_head(box_dim, hidden, self.coder.code_size)
