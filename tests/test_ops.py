@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pointenet.ops import (farthest_point_sample, gather, knn, local_covariance, normal_curvature, pose,
-                           three_nn_interpolate)
+from pointenet.ops import (ball_query, farthest_point_sample, gather, knn, local_covariance, normal_curvature,
+                           pose, spread_ball_query, three_nn_interpolate)
 from pointenet.ops.fps import _has_fpsample
 
 
@@ -350,3 +350,53 @@ def test_fps_of_an_fps_sample_is_its_prefix(backend):
     first = gather(xyz, farthest_point_sample(xyz, 300, backend=backend))  # more picks than distinct far points need
     for n in (150, 37, 1):
         assert torch.equal(farthest_point_sample(first, n, backend=backend), _fps_prefix(first, n))
+
+
+def _line(n: int = 100):
+    """``n`` points on the x axis at 0, 1, ..., n-1 (shuffled) and a centre at the origin: the
+    i-th nearest neighbour is the point at x = i."""
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
+    xyz = torch.zeros(1, n, 3)
+    xyz[0, :, 0] = perm.float()
+    d2, idx = knn(torch.zeros(1, 1, 3), xyz, n)
+    return xyz, d2, idx
+
+
+def test_ball_query_keeps_the_nearest_within_the_radius_and_pads_with_the_first():
+    xyz, d2, idx = _line()
+    x = lambda nbr: xyz[0, nbr[0, 0], 0].tolist()           # noqa: E731
+    assert x(ball_query(d2, idx, 50.5, 4)) == [0, 1, 2, 3]
+    assert x(ball_query(d2, idx, 1.5, 4)) == [0, 1, 0, 0]
+
+
+def test_spread_ball_query_hand_computed_ranks():
+    """51 points within the radius (x = 0 .. 50), k = 4: ranks 0, 12, 25, 38 (floor(j 51 / 4));
+    only the first P neighbours count (P = 20: ranks 0, 5, 10, 15); none within the radius: the
+    nearest, k times."""
+    xyz, d2, idx = _line()
+    x = lambda nbr: xyz[0, nbr[0, 0], 0].tolist()           # noqa: E731
+    assert x(spread_ball_query(d2, idx, 50.5, 4)) == [0, 12, 25, 38]
+    assert x(spread_ball_query(d2[..., :20], idx[..., :20], 50.5, 4)) == [0, 5, 10, 15]
+    assert x(spread_ball_query(d2 + 10.0, idx, 1.0, 3)) == [0, 0, 0]
+    with pytest.raises(ValueError, match="at least k"):
+        spread_ball_query(d2[..., :3], idx[..., :3], 50.5, 4)
+
+
+def test_spread_ball_query_equals_ball_query_as_a_set_when_the_ball_holds_at_most_k():
+    """Random clouds: within the radius, every pick; where the ball holds c <= k points, the set of
+    picks is ball query's (so max-pooled groups agree); where it holds more, the picks reach
+    farther than the k nearest."""
+    g = torch.Generator().manual_seed(5)
+    xyz, centres = torch.rand(2, 300, 3, generator=g) * 4, torch.rand(2, 16, 3, generator=g) * 4
+    d2, idx = knn(centres, xyz, 64)
+    for r in (0.3, 0.6, 1.5):
+        near, spread = ball_query(d2, idx, r, 8), spread_ball_query(d2, idx, r, 8)
+        count = (d2 <= r * r).sum(-1)
+        dist = (gather(xyz, spread.flatten(1)).view(2, 16, 8, 3) - centres[:, :, None]).norm(dim=-1)
+        assert bool(((dist <= r + 1e-6) | (count[..., None] == 0)).all())
+        for b in range(2):
+            for s in range(16):
+                if count[b, s] <= 8:
+                    assert set(spread[b, s].tolist()) == set(near[b, s].tolist())
+                else:
+                    assert dist[b, s].max() > d2[b, s, 7].sqrt() - 1e-6

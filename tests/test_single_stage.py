@@ -335,6 +335,41 @@ def test_grouping_at_given_centres_against_a_brute_force_loop():
     assert torch.allclose(fps_feat, layer.group(xyz, feat, fps_centres))
 
 
+def test_spread_grouping_at_given_centres_against_a_brute_force_loop():
+    """``SetAbstraction(pool=P).group``: per centre, of its ``max(P, k)`` nearest points the ``c``
+    within the radius (at least one), those of ranks ``floor(j c / k)``; perturbed BN buffers."""
+    g = torch.Generator().manual_seed(4)
+    torch.manual_seed(4)
+    layer = SetAbstraction(5, 4, (0.8, 2.0), (4, 8), ((16,), (8, 12)), pool=20)
+    for m in layer.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    layer.eval()
+    xyz, feat = torch.rand(2, 60, 3, generator=g) * 4, torch.randn(2, 60, 5, generator=g)
+    centres = torch.rand(2, 4, 3, generator=g) * 4
+    with torch.no_grad():
+        got = layer.group(xyz, feat, centres)
+        want = torch.zeros(2, 4, 28)
+        for b in range(2):
+            for s in range(4):
+                d = (xyz[b] - centres[b, s]).norm(dim=1)
+                order = torch.argsort(d)[:20]
+                cols = []
+                for r, k, mlp in zip(layer.radii, layer.nsamples, layer.mlps):
+                    c = max(int((d[order] <= r).sum()), 1)
+                    nbr = order[[j * c // k for j in range(k)]]
+                    x = torch.cat([(xyz[b, nbr] - centres[b, s]) / r, feat[b, nbr]], 1)
+                    cols.append(mlp(x).max(0).values)
+                want[b, s] = torch.cat(cols)
+    assert torch.allclose(got, want, atol=1e-5)
+    nearest = SetAbstraction(5, 4, (0.8, 2.0), (4, 8), ((16,), (8, 12))).eval()
+    nearest.load_state_dict(layer.state_dict())
+    assert not torch.allclose(got, nearest.group(xyz, feat, centres), atol=1e-3)   # the spread differs
+    with pytest.raises(ValueError, match="pool"):
+        SetAbstraction(5, 4, (0.8,), (4,), ((16,),), pool=-1)
+
+
 def test_candidates_are_each_class_s_best_points_moved_by_their_votes():
     """Per-point class scores and votes set through forward hooks (random scores, no ties; vote =
     a fixed offset): the candidates are the 24 best points of Car, then of Pedestrian, then of
