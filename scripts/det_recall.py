@@ -4,8 +4,9 @@ detections on test frames.
     python scripts/det_recall.py CHECKPOINT [--frames 30] [--iou 0.5] [--min-points 5] [--json]
 
 For every ground-truth box of a detected class with at least ``--min-points`` of the frame's
-sampled points inside it: whether a stage-1 proposal of its class (PointRCNN only) and whether a
-final detection of its class overlaps it with 3D IoU >= ``--iou``; also the median number of
+sampled points inside it: whether a proposal of its class (PointRCNN: a stage-1 proposal; the
+single stage: the box of any candidate, before the score threshold and NMS, labelled with its
+best class) and whether a final detection of its class overlaps it with 3D IoU >= ``--iou``; also the median number of
 points on those objects and the proposals per frame of each class. Frames: the checkpoint's own
 test split (``data`` section of its config), the first ``--frames`` of them.
 """
@@ -20,13 +21,16 @@ import torch
 
 
 def recall(model, ds, frames: int = 30, iou_min: float = 0.5, min_points: int = 5) -> dict:
-    """Per-class recall of ``model`` (eval mode; PointRCNN's ``_stage1`` / ``proposals`` when it
-    has them) on the first ``frames`` frames of the scenes data set ``ds``."""
+    """Per-class recall of ``model`` (eval mode; PointRCNN's ``_stage1`` / ``proposals``, or the
+    single stage's candidate boxes from ``head``) on the first ``frames`` frames of the scenes
+    data set ``ds``."""
+    from pointenet.models.detector.detector import point_boxes
     from pointenet.ops.boxes import iou_3d, points_in_boxes_index
     from pointenet.tasks.detection import collate, gt_labels
 
     classes = list(model.classes)
-    two_stage = hasattr(model, "proposals")
+    two_stage, single_stage = hasattr(model, "proposals"), hasattr(model, "head")
+    staged = two_stage or single_stage
     stats = {c: {"objects": 0, "points": [], "proposal_recall": 0, "detection_recall": 0, "proposals": 0}
              for c in classes}
 
@@ -43,9 +47,13 @@ def recall(model, ds, frames: int = 30, iou_min: float = 0.5, min_points: int = 
             if two_stage:
                 _, _, cls, reg = model._stage1(pts)
                 prop, _, plab = model.proposals(pts[0, :, :3], cls[0], reg[0])
+            elif single_stage:
+                h = model.head(pts)
+                plab = h["cls"][0].argmax(-1)
+                prop = point_boxes(model.coder, h["xyz"][0].float(), h["reg"][0].float(), model.mean_sizes[plab])
         inside = points_in_boxes_index(pts[0, :, :3], gt) if len(gt) else None
         for k, c in enumerate(classes):
-            if two_stage:
+            if staged:
                 stats[c]["proposals"] += int((plab == k).sum())
         for j in range(len(gt)):
             k = int(labels[j])
@@ -55,16 +63,16 @@ def recall(model, ds, frames: int = 30, iou_min: float = 0.5, min_points: int = 
             s = stats[classes[k]]
             s["objects"] += 1
             s["points"].append(count)
-            if two_stage:
+            if staged:
                 s["proposal_recall"] += hit(gt[j], prop, plab, k)
             s["detection_recall"] += hit(gt[j], det["boxes"], det["labels"], k)
     out = {}
     for c, s in stats.items():
         m = max(s["objects"], 1)
         out[c] = {"objects": s["objects"], "median_points": statistics.median(s["points"]) if s["points"] else 0,
-                  "proposal_recall": s["proposal_recall"] / m if two_stage else None,
+                  "proposal_recall": s["proposal_recall"] / m if staged else None,
                   "detection_recall": s["detection_recall"] / m,
-                  "proposals_per_frame": s["proposals"] / n if two_stage else None}
+                  "proposals_per_frame": s["proposals"] / n if staged else None}
     return {"frames": n, "iou": iou_min, "min_points": min_points, "classes": out}
 
 

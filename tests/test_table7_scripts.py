@@ -405,3 +405,39 @@ def test_det_inference_sweep_sets_and_restores_options_of_an_oracle_detector(ora
         sw.apply_row(model, {"rcnn": {"nms": 0.1}})
     with pytest.raises(SystemExit, match="no 'head'"):
         sw.apply_row(model, {"head": {"pre_nms": 10}})
+
+
+@pytest.mark.parametrize("shift", [0.0, 2.0])
+def test_det_recall_reads_the_single_stage_candidates(oracle_frames, shift):
+    """A single-stage stub whose candidates sit on the true centres with the residual codes of the
+    true boxes moved by ``shift`` metres and their classes' logits: candidate ('proposal') recall 1
+    (0 when moved 2 m: every IoU below 0.5); its detections are the truth: recall 1."""
+    from pointenet.models.detector.coders import ResidualCoder
+
+    rec = _script("det_recall")
+    ds, truth = oracle_frames
+    sizes = torch.tensor([[3.9, 1.6, 1.56], [0.8, 0.6, 1.73], [1.76, 0.6, 1.73]])
+
+    class OracleSSD(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.classes, self.i, self.coder, self.mean_sizes = DETECTED, 0, ResidualCoder(True), sizes
+
+        def forward(self, pts):
+            boxes, lab = truth[self.i]
+            self.i += 1
+            return [{"boxes": boxes, "labels": lab, "scores": torch.ones(len(lab))}]
+
+        def head(self, pts):
+            boxes, lab = truth[self.i - 1]
+            moved = boxes + torch.tensor([shift, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+            reg = self.coder.encode(moved, self.coder.anchors_from_points(boxes[:, :3], sizes[lab]))
+            cls = torch.full((len(lab), 3), -9.0).scatter(1, lab[:, None], 9.0)
+            return {"xyz": boxes[None, :, :3], "cls": cls[None], "reg": reg[None]}
+
+    res = rec.recall(OracleSSD(), ds, frames=2)
+    found = {c: s for c, s in res["classes"].items() if s["objects"]}
+    assert "Car" in found
+    for s in found.values():
+        assert s["detection_recall"] == 1.0 and s["proposal_recall"] == (1.0 if shift == 0 else 0.0)
+        assert s["proposals_per_frame"] > 0
