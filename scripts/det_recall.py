@@ -1,14 +1,15 @@
-"""Where a detector loses objects: per class, the recall of its stage-1 proposals and of its final
-detections on test frames.
+"""Where a detector loses objects: per class, the recall of its proposals (PointRCNN's stage 1,
+the single stage's candidates) and of its final detections on test or validation frames.
 
-    python scripts/det_recall.py CHECKPOINT [--frames 30] [--iou 0.5] [--min-points 5] [--json]
+    python scripts/det_recall.py CHECKPOINT [--frames 30] [--iou 0.5] [--min-points 5] [--split test] [--json]
 
 For every ground-truth box of a detected class with at least ``--min-points`` of the frame's
 sampled points inside it: whether a proposal of its class (PointRCNN: a stage-1 proposal; the
 single stage: the box of any candidate, before the score threshold and NMS, labelled with its
-best class) and whether a final detection of its class overlaps it with 3D IoU >= ``--iou``; also the median number of
-points on those objects and the proposals per frame of each class. Frames: the checkpoint's own
-test split (``data`` section of its config), the first ``--frames`` of them.
+best class) and whether a final detection of its class overlaps it with 3D IoU >= ``--iou``;
+also the median number of points on those objects and the proposals per frame of each class.
+Frames: the checkpoint's own ``--split`` (``test`` or ``val``; ``data`` section of its config),
+the first ``--frames`` of them.
 """
 
 from __future__ import annotations
@@ -82,17 +83,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--iou", type=float, default=0.5)
     p.add_argument("--min-points", type=int, default=5)
+    p.add_argument("--split", choices=("test", "val"), default="test")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     from pointenet.data.build import build_split
     from pointenet.engine.checkpoint import open_model
 
     model, ckpt, _ = open_model(a.checkpoint)
-    res = recall(model, build_split(ckpt["config"], "test", None), a.frames, a.iou, a.min_points)
+    res = recall(model, build_split(ckpt["config"], a.split, None), a.frames, a.iou, a.min_points)
     if a.json:
         print(json.dumps(res))
         return 0
-    print(f"{res['frames']} test frames, 3D IoU >= {res['iou']}, objects with >= {res['min_points']} points\n")
+    print(f"{res['frames']} {a.split} frames, 3D IoU >= {res['iou']}, objects with >= {res['min_points']} points\n")
     print("| class | objects | median points | proposal recall | detection recall | proposals / frame |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     fmt = lambda v, f: "–" if v is None else f.format(v)  # noqa: E731

@@ -157,11 +157,21 @@ def test_classification_targets_are_the_centreness_of_each_vote():
     reg = torch.zeros(1, 4, 8)
     reg[0, :2] = coder.encode(target_boxes, coder.anchors_from_points(xyz[0, :2], mean))
     fg, pcls, pbox = torch.tensor([[1, 1, 0, -1]]), torch.tensor([[0, 0, -1, -1]]), torch.tensor([[0, 0, -1, -1]])
-    cfg = dict(focal_gamma=2.0, focal_alpha=0.25, beta=1.0 / 9.0, reg_weight=1.0, corner_weight=1.0)
+    cfg = dict(focal_gamma=2.0, focal_alpha=0.25, beta=1.0 / 9.0, reg_weight=1.0, corner_weight=1.0,
+               score_target="centreness")
     sizes = torch.tensor([MEAN_SIZES[c] for c in ("Car", "Pedestrian", "Cyclist")])
     logits = torch.randn(1, 4, 3, generator=torch.Generator().manual_seed(0))
     out = ssd_loss(coder, sizes, cfg, xyz, logits, reg, fg, pcls, pbox, [torch.stack([car, van])])
     assert float(out["fg_centreness"]) == pytest.approx((1 + SQRT3_9) / 2, abs=1e-5)
+    # IoU-aware targets: point 0 predicts the car itself (IoU 1), point 1 the car moved by (1, 0.5, 0)
+    # in its own frame (overlap 3 x 1.5 x 2 = 9 of 16 + 16 - 9: IoU 9 / 23)
+    iou = ssd_loss(coder, sizes, dict(cfg, score_target="iou"), xyz, logits, reg, fg, pcls, pbox,
+                   [torch.stack([car, van])])
+    assert float(iou["fg_centreness"]) == pytest.approx((1 + 9 / 23) / 2, abs=1e-5)
+    want_iou = torch.zeros(1, 3, 3)
+    want_iou[0, 0, 0], want_iou[0, 1, 0] = 1.0, 9 / 23
+    assert float(iou["ssd_cls"]) == pytest.approx(float(soft_focal_loss(logits[0, :3], want_iou[0]).sum() / 2),
+                                                  rel=1e-4)
     target = torch.zeros(1, 4, 3)
     target[0, 0, 0], target[0, 1, 0] = 1.0, SQRT3_9
     assert torch.allclose(class_targets(fg, pcls, torch.tensor([1.0, SQRT3_9]), 3), target)
@@ -429,6 +439,8 @@ def test_fps_candidates_spread_over_the_voted_centres():
     assert not second[picked["topk"][:24]].any() and second[picked["fps"][:24]].any()
     with pytest.raises(ValueError, match="candidate_sampling"):
         tiny(head=dict(TINY["head"], **VOTE, candidate_sampling="random"))
+    with pytest.raises(ValueError, match="score_target"):
+        tiny(head=dict(TINY["head"], score_target="centre"))
 
 
 def test_vote_output_contract_and_gradients():

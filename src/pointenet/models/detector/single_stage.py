@@ -22,7 +22,9 @@ either on every point or on the features grouped around the voted centres of can
    *set to* the centre-ness of its voted centre in its ground-truth box (:func:`centreness`, 0 when
    the vote leaves the box), 0 for background; the class score therefore ranks points by how
    close to the centre they vote, and is the box's confidence. Trained with the soft-target
-   sigmoid focal loss (:func:`soft_focal_loss`, the focal loss where targets are 0 / 1).
+   sigmoid focal loss (:func:`soft_focal_loss`, the focal loss where targets are 0 / 1). With
+   ``head.score_target: iou`` the target is instead the 3D IoU of the point's predicted box with
+   its ground-truth box (IoU-aware confidence).
 4. **Inference**: the ``pre_nms`` best scoring points (score at least ``score_thresh``), their
    decoded boxes, rotated BEV NMS per class (:func:`nms_per_class`), at most ``max_detections``.
 
@@ -62,7 +64,7 @@ import torch.nn.functional as F
 
 from ...ops import gather
 from ...ops.fps import farthest_point_sample
-from ...ops.boxes import nms_rotated
+from ...ops.boxes import iou_3d_aligned, nms_rotated
 from ..registry import register_model
 from .backbone import SetAbstraction
 from .blocks import class_head, mlp_head
@@ -77,7 +79,8 @@ SSD_DEFAULTS = dict(head_dims=(128, 128), gt_margin=0.2, focal_alpha=0.25, focal
                     corner_weight=1.0, beta=1.0 / 9.0, pre_nms=1024, score_thresh=0.05, nms_thresh=0.1,
                     max_detections=100, aggregate="none", candidates=128, candidate_sampling="topk",
                     candidate_pool=4, vote_radii=(1.6, 3.2), vote_nsamples=(16, 32),
-                    vote_mlps=((64, 128), (64, 128)), vote_pool=0, vote_weight=1.0, heading="full")
+                    vote_mlps=((64, 128), (64, 128)), vote_pool=0, vote_weight=1.0, heading="full",
+                    score_target="centreness")
 #: Where the box heads look (``head.aggregate``): each point's own features (``none``), or the
 #: features grouped around the voted centres of the best scoring candidate points (``vote``).
 AGGREGATES = ("none", "vote")
@@ -90,6 +93,11 @@ CANDIDATE_SAMPLINGS = ("topk", "fps")
 #: and its half turn are the same box for the 3D IoU, and a front / back symmetric object gives no
 #: cue to tell them apart).
 HEADINGS = ("full", "axis")
+#: What a foreground candidate's class score is trained towards (``head.score_target``): the
+#: centre-ness of its predicted centre in its box (``centreness``, 3DSSD), or the 3D IoU of its
+#: predicted box with that box (``iou``: the score then ranks boxes by their overlap, which is
+#: what NMS and AP reward).
+SCORE_TARGETS = ("centreness", "iou")
 
 
 # ---------------------------------------------------------------------------------- targets
@@ -160,7 +168,8 @@ def vote_loss(votes: torch.Tensor, xyz: torch.Tensor, fg: torch.Tensor, pbox: to
 def ssd_loss(coder: ResidualCoder, mean_sizes: torch.Tensor, cfg: dict, xyz, cls, reg, fg, pcls, pbox,
              gt_boxes) -> dict:
     """The head's losses of a batch (see the module docstring): ``ssd_cls``, ``ssd_reg``,
-    ``ssd_corner``, and ``fg_centreness`` (the mean target of the foreground points, detached).
+    ``ssd_corner``, and ``fg_centreness`` (the mean class target of the foreground points, the
+    centre-ness or IoU of ``head.score_target``, detached).
 
     Shapes: ``xyz [B, N, 3]``, ``cls [B, N, K]``, ``reg [B, N, 8]``, ``fg / pcls / pbox [B, N]``
     (:func:`~.targets.point_targets`), ``gt_boxes`` one ``[M_b, 7]`` per frame, ``mean_sizes [K, 3]``."""
@@ -170,7 +179,8 @@ def ssd_loss(coder: ResidualCoder, mean_sizes: torch.Tensor, cfg: dict, xyz, cls
         mean = mean_sizes[pcls[b, i]].to(xyz.dtype)
         pred = point_boxes(coder, xyz[b, i], reg[b, i], mean)
         with torch.no_grad():
-            t = centreness(pred[:, :3], boxes).to(cls.dtype)      # at the voted centres
+            t = (iou_3d_aligned(pred, boxes) if cfg["score_target"] == "iou"
+                 else centreness(pred[:, :3], boxes)).to(cls.dtype)
         code = coder.encode(boxes, coder.anchors_from_points(xyz[b, i], mean)).to(reg.dtype)
         reg_loss = F.smooth_l1_loss(reg[b, i], code, beta=cfg["beta"], reduction="none").sum(1).mean()
         corners = corner_loss(pred, boxes, coder.symmetric_heading)
@@ -245,6 +255,8 @@ class PointSSD(PointDetector):
         self.coder = ResidualCoder(encode_angle_by_sincos=True, symmetric_heading=c["heading"] == "axis")
         if c["aggregate"] not in AGGREGATES:
             raise ValueError(f"unknown head.aggregate {c['aggregate']!r}; choose one of {AGGREGATES}")
+        if c["score_target"] not in SCORE_TARGETS:
+            raise ValueError(f"unknown head.score_target {c['score_target']!r}; choose one of {SCORE_TARGETS}")
         if c["candidate_sampling"] not in CANDIDATE_SAMPLINGS:
             raise ValueError(f"unknown head.candidate_sampling {c['candidate_sampling']!r}; "
                              f"choose one of {CANDIDATE_SAMPLINGS}")
