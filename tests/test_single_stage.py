@@ -317,45 +317,39 @@ def test_vote_loss_against_hand_computed_offsets():
     assert float(vote_loss(votes, xyz, torch.zeros_like(fg), pbox, boxes, 0.1)) == 0.0
 
 
-def test_grouping_at_given_centres_against_a_brute_force_loop():
-    """``SetAbstraction.group`` at centres that are not points: per centre the ``k`` nearest points,
-    those beyond the radius replaced by the nearest, offsets over the radius beside the features,
-    the scale's MLP, max over the group; scales concatenated."""
-    g = torch.Generator().manual_seed(3)
-    torch.manual_seed(3)
-    layer = SetAbstraction(5, 4, (0.8, 2.0), (4, 8), ((16,), (8, 12))).eval()
-    xyz, feat = torch.rand(2, 60, 3, generator=g) * 4, torch.randn(2, 60, 5, generator=g)
-    centres = torch.rand(2, 4, 3, generator=g) * 4
-    with torch.no_grad():
-        got = layer.group(xyz, feat, centres)
-        want = torch.zeros(2, 4, 28)
-        for b in range(2):
-            for s in range(4):
-                d = (xyz[b] - centres[b, s]).norm(dim=1)
-                order = torch.argsort(d)
-                cols = []
-                for r, k, mlp in zip(layer.radii, layer.nsamples, layer.mlps):
-                    nbr = order[:k].clone()
-                    nbr[d[nbr] > r] = order[0]
-                    x = torch.cat([(xyz[b, nbr] - centres[b, s]) / r, feat[b, nbr]], 1)
-                    cols.append(mlp(x).max(0).values)
-                want[b, s] = torch.cat(cols)
-    assert got.shape == (2, 4, 28) and torch.allclose(got, want, atol=1e-5)
-    fps_centres, fps_feat = layer(xyz, feat)                 # forward = FPS centres, then group
-    assert torch.allclose(fps_feat, layer.group(xyz, feat, fps_centres))
+def _nearest_picks(d: torch.Tensor, r: float, k: int) -> torch.Tensor:
+    """Ball query by hand: the ``k`` nearest of distances ``d [N]``, those beyond ``r`` -> the nearest."""
+    order = torch.argsort(d)
+    nbr = order[:k].clone()
+    nbr[d[nbr] > r] = order[0]
+    return nbr
 
 
-def test_spread_grouping_at_given_centres_against_a_brute_force_loop():
-    """``SetAbstraction(pool=P).group``: per centre, of its ``max(P, k)`` nearest points the ``c``
-    within the radius (at least one), those of ranks ``floor(j c / k)``; perturbed BN buffers."""
-    g = torch.Generator().manual_seed(4)
-    torch.manual_seed(4)
-    layer = SetAbstraction(5, 4, (0.8, 2.0), (4, 8), ((16,), (8, 12)), pool=20)
+def _spread_picks(pool: int):
+    """Spread ball query by hand: of the ``pool`` nearest, the ``c`` within ``r`` (at least one),
+    those of ranks ``floor(j c / k)``."""
+    def picks(d: torch.Tensor, r: float, k: int) -> torch.Tensor:
+        order = torch.argsort(d)[:pool]
+        c = max(int((d[order] <= r).sum()), 1)
+        return order[[j * c // k for j in range(k)]]
+    return picks
+
+
+@pytest.mark.parametrize("pool", [0, 20])
+def test_grouping_at_given_centres_against_a_brute_force_loop(pool):
+    """``SetAbstraction(pool=P).group`` at centres that are not points: per centre and scale the
+    picks of :func:`_nearest_picks` (``pool`` 0) or :func:`_spread_picks`, offsets over the radius
+    beside the features, the scale's MLP, max over the group; scales concatenated. Batch-norm
+    buffers perturbed."""
+    g = torch.Generator().manual_seed(3 + pool)
+    torch.manual_seed(3 + pool)
+    layer = SetAbstraction(5, 4, (0.8, 2.0), (4, 8), ((16,), (8, 12)), pool=pool)
     for m in layer.modules():
         if isinstance(m, torch.nn.BatchNorm1d):
             m.running_mean.uniform_(-0.5, 0.5)
             m.running_var.uniform_(0.5, 2.0)
     layer.eval()
+    picks = _spread_picks(pool) if pool else _nearest_picks
     xyz, feat = torch.rand(2, 60, 3, generator=g) * 4, torch.randn(2, 60, 5, generator=g)
     centres = torch.rand(2, 4, 3, generator=g) * 4
     with torch.no_grad():
@@ -364,18 +358,19 @@ def test_spread_grouping_at_given_centres_against_a_brute_force_loop():
         for b in range(2):
             for s in range(4):
                 d = (xyz[b] - centres[b, s]).norm(dim=1)
-                order = torch.argsort(d)[:20]
                 cols = []
                 for r, k, mlp in zip(layer.radii, layer.nsamples, layer.mlps):
-                    c = max(int((d[order] <= r).sum()), 1)
-                    nbr = order[[j * c // k for j in range(k)]]
+                    nbr = picks(d, r, k)
                     x = torch.cat([(xyz[b, nbr] - centres[b, s]) / r, feat[b, nbr]], 1)
                     cols.append(mlp(x).max(0).values)
                 want[b, s] = torch.cat(cols)
-    assert torch.allclose(got, want, atol=1e-5)
-    nearest = SetAbstraction(5, 4, (0.8, 2.0), (4, 8), ((16,), (8, 12))).eval()
-    nearest.load_state_dict(layer.state_dict())
-    assert not torch.allclose(got, nearest.group(xyz, feat, centres), atol=1e-3)   # the spread differs
+        assert got.shape == (2, 4, 28) and torch.allclose(got, want, atol=1e-5)
+        fps_centres, fps_feat = layer(xyz, feat)                 # forward = FPS centres, then group
+        assert torch.allclose(fps_feat, layer.group(xyz, feat, fps_centres))
+        if pool:                                                 # the spread picks differ from the nearest
+            nearest = SetAbstraction(5, 4, (0.8, 2.0), (4, 8), ((16,), (8, 12))).eval()
+            nearest.load_state_dict(layer.state_dict())
+            assert not torch.allclose(got, nearest.group(xyz, feat, centres), atol=1e-3)
     with pytest.raises(ValueError, match="pool"):
         SetAbstraction(5, 4, (0.8,), (4,), ((16,),), pool=-1)
 

@@ -34,6 +34,7 @@ model:
     head_dims: [64, 64]  # hidden widths of the class and box heads
     aggregate: vote      # box heads on features grouped around voted centres (3DSSD's candidate layer)
     candidates: 128      # per class, its best scoring points of the frame, whose votes become box origins
+    candidate_sampling: fps  # farthest point sampling of the voted centres of each class's 4 x 128 best points
     vote_radii: [1.6, 3.2]
     vote_nsamples: [16, 32]
     vote_mlps: [[64, 128], [64, 128]]
