@@ -24,7 +24,8 @@
 # (always with the seed suffix; wall.txt: the run's seconds, summed over the legs of a run that was
 # interrupted and resumed, then with a second line "resumed"). Seeds are the outer loop: every
 # preset's seed 0 comes before any seed 1. A folder with metrics.json is done and skipped; one with
-# last.pt is resumed; one with run files but no last.pt (stopped in its first epoch) starts over.
+# last.pt is resumed; one with run files but no last.pt (stopped in its first epoch) starts over
+# (the seconds of its earlier legs dropped).
 #
 # Two (or more) copies may run side by side on the same OUT and share the work: before training a
 # run, a copy claims it with an atomic `mkdir OUT/<preset>-s<seed>.claim` (holding a file `owner`:
@@ -98,7 +99,9 @@ for seed in $SEEDS; do
     fi
     again=()
     if [ -f "$dir/last.pt" ]; then again=(--resume "$dir/last.pt")
-    elif [ -d "$dir" ] && [ -n "$(ls -A "$dir")" ]; then again=(--overwrite); fi
+    elif [ -d "$dir" ] && [ -n "$(ls -A "$dir")" ]; then   # starts over: earlier legs do not count
+      again=(--overwrite); rm -f "$dir/wall.partial"
+    fi
     echo "$(date -u +%FT%TZ) start $run ${again[*]:-} ${EXTRA[*]:-}"
     start=$(date +%s)
     "$POINTENET" detect train --preset "$preset" --out "$dir" --no-progress --json "${again[@]}" \

@@ -241,6 +241,29 @@ def test_two_copies_of_the_ablation_share_the_runs(tmp_path):
     assert len((out / "calls.txt").read_text().splitlines()) == len(calls)
 
 
+def test_ablation_wall_time_counts_the_legs_of_a_resumed_run_only(tmp_path):
+    """A run with last.pt is resumed and its earlier legs (wall.partial) are added to wall.txt; a
+    run stopped in its first epoch (run files, no last.pt) starts over and its legs are dropped."""
+    stub = tmp_path / "pointenet"
+    stub.write_text(STUB)
+    stub.chmod(0o755)
+    out = tmp_path / "out"
+    for run, files in (("a-s0", ("last.pt",)), ("b-s0", ("log.csv",))):
+        (out / run).mkdir(parents=True)
+        for f in files:
+            (out / run / f).write_text("x")
+        (out / run / "wall.partial").write_text("500\n")
+    res = subprocess.run(["bash", str(SCRIPTS / "table7_ablation.sh"), str(out), "", "0", "a b"],
+                         env=dict(os.environ, POINTENET=str(stub)), capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr
+    calls = (out / "calls.txt").read_text().splitlines()
+    assert "--resume" in calls[0] and "--overwrite" in calls[1]
+    a, b = ((out / r / "wall.txt").read_text().split() for r in ("a-s0", "b-s0"))
+    assert 500 <= int(a[0]) < 560 and a[1] == "resumed"
+    assert int(b[0]) < 60 and len(b) == 1
+    assert not (out / "a-s0" / "wall.partial").exists() and not (out / "b-s0" / "wall.partial").exists()
+
+
 # ----------------------------------------------------------------------- det_frame_cost.py
 
 
