@@ -55,7 +55,7 @@ class SetAbstraction(nn.Module):
     def group(self, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor) -> torch.Tensor:
         """The level's features at given ``centres [B, S, 3]`` (any points, not only FPS's):
         ``xyz [B, N, 3]``, ``feat [B, N, C] | None`` -> ``[B, S, out_dim]``."""
-        d2, idx = knn(centres, xyz, min(max(self.pool, *self.nsamples), xyz.shape[1]))
+        d2, idx = knn(centres, xyz, max(min(self.pool, xyz.shape[1]), *self.nsamples))   # pool 0: as before
         select = spread_ball_query if self.pool else ball_query
         outs = []
         for r, k, mlp in zip(self.radii, self.nsamples, self.mlps):
