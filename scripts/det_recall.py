@@ -2,6 +2,7 @@
 the single stage's candidates) and of its final detections on test or validation frames.
 
     python scripts/det_recall.py CHECKPOINT [--frames 30] [--iou 0.5] [--min-points 5] [--split test] [--json]
+    python scripts/det_recall.py CHECKPOINT --proposal-ap [--frames 100] [--split val]
 
 For every ground-truth box of a detected class with at least ``--min-points`` of the frame's
 sampled points inside it: whether a proposal of its class (PointRCNN: a stage-1 proposal; the
@@ -10,6 +11,12 @@ best class) and whether a final detection of its class overlaps it with 3D IoU >
 also the median number of points on those objects and the proposals per frame of each class.
 Frames: the checkpoint's own ``--split`` (``test`` or ``val``; ``data`` section of its config),
 the first ``--frames`` of them.
+
+``--proposal-ap`` scores PointRCNN's stage-1 proposals as if they were the final detections
+(3D AP_R40 of the devkit evaluation, ``pointenet detect eval``'s keys): each class's proposals
+after a rotated BEV NMS at the detector's ``rcnn.nms_thresh``, scored by their stage-1 score, at
+most ``rcnn.max_detections`` per class; what a one-stage point-based detector on the same features
+and training budget would report, against which stage 2's gain is measured.
 """
 
 from __future__ import annotations
@@ -77,6 +84,43 @@ def recall(model, ds, frames: int = 30, iou_min: float = 0.5, min_points: int = 
     return {"frames": n, "iou": iou_min, "min_points": min_points, "classes": out}
 
 
+class StageOne(torch.nn.Module):
+    """A PointRCNN ``model`` whose detections are its stage-1 proposals (see the module docstring):
+    ``forward(points [B, N, 3+])`` -> one ``{boxes [D, 7], scores [D], labels [D], seg_scores [N],
+    dse_scores}`` per frame."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model, self.classes, self.rpn_cfg = model, model.classes, model.rpn_cfg
+
+    @torch.no_grad()
+    def forward(self, points: torch.Tensor) -> list[dict]:
+        from pointenet.models.detector.single_stage import nms_per_class
+
+        m, c = self.model, self.model.rcnn_cfg
+        _, plug, cls, reg = m._stage1(points)
+        dse, out = m.dse_scores(plug), []
+        for b in range(len(points)):
+            boxes, scores, labels = m.proposals(points[b, :, :3], cls[b], reg[b])
+            keep = nms_per_class(boxes, scores, labels, c["nms_thresh"], int(c["max_detections"]))
+            out.append({"boxes": boxes[keep], "scores": scores[keep], "labels": labels[keep],
+                        "seg_scores": cls[b].sigmoid().max(-1).values,
+                        "dse_scores": dse[b] if dse is not None else None})
+        return out
+
+
+def proposal_ap(model, ds, frames: int = 100) -> dict:
+    """``pointenet detect eval``'s AP keys (floats only) of ``StageOne(model)`` on the first
+    ``frames`` frames of ``ds``."""
+    from torch.utils.data import DataLoader, Subset
+
+    from pointenet.tasks.detection import collate, evaluate
+
+    sub = Subset(ds, range(min(frames, len(ds))))
+    res = evaluate(StageOne(model).eval(), DataLoader(sub, batch_size=2, collate_fn=collate), sub)
+    return {k: v for k, v in res.items() if isinstance(v, float)}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint")
@@ -85,11 +129,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-points", type=int, default=5)
     p.add_argument("--split", choices=("test", "val"), default="test")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--proposal-ap", action="store_true", help="AP of PointRCNN's stage-1 proposals as detections")
     a = p.parse_args(argv)
     from pointenet.data.build import build_split
     from pointenet.engine.checkpoint import open_model
 
     model, ckpt, _ = open_model(a.checkpoint)
+    if a.proposal_ap:
+        if not hasattr(model, "proposals"):
+            raise SystemExit("--proposal-ap needs a two-stage (pointrcnn) checkpoint")
+        res = proposal_ap(model.eval(), build_split(ckpt["config"], a.split, None), a.frames)
+        if a.json:
+            print(json.dumps(res))
+            return 0
+        print(f"stage-1 proposals as detections, {a.frames} {a.split} frames, 3D AP_R40 (%)\n")
+        print("| Car easy / mod. / hard | Car BEV mod. | Ped. mod. | Cyc. mod. |\n| --- | --- | --- | --- |")
+        print(f"| {res['car_3d_easy']:.2f} / {res['car_3d_moderate']:.2f} / {res['car_3d_hard']:.2f} | "
+              f"{res['car_bev_moderate']:.2f} | {res['ped_3d_moderate']:.2f} | {res['cyc_3d_moderate']:.2f} |")
+        return 0
     res = recall(model, build_split(ckpt["config"], a.split, None), a.frames, a.iou, a.min_points)
     if a.json:
         print(json.dumps(res))

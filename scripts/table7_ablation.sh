@@ -10,15 +10,18 @@
 #     EXTRA    key=value overrides given to every run, e.g. train.epochs=10 (the presets'
 #              defaults are the benchmark: 1,000 / 100 / 300 frames, 5 epochs)
 #
-# Default rows, the cheaper single-stage detector (point-ssd) first:
-#   det-sim-ssd                       PointSSD alone
-#   det-sim-ssd-mge                   + MGE
-#   det-sim-ssd-mge-dse-nod           + MGE + DSE without d (focal loss, alpha 0.25)
-#   det-sim-ssd-mge-dse-nod-noalpha   control: + MGE + DSE without d, alpha none (differs from the
-#                                     next row only in d)
-#   det-sim-ssd-mge-dse               + MGE + DSE with d (the full plug-in)
-#   det-sim-ssd-mge-dse-learned       + MGE + DSE, d learned from the task loss
-# then the two-stage detector (pointrcnn): det-sim (alone) and det-sim-mge-dse (full plug-in).
+# Default rows: the five rows of the paper's Table 7 (with the control) and the learned d on the
+# two-stage detector (pointrcnn), the detector that converges at the presets' 5-epoch budget:
+#   det-sim                       PointRCNN alone
+#   det-sim-mge                   + MGE
+#   det-sim-mge-dse-nod           + MGE + DSE without d (focal loss, alpha 0.25)
+#   det-sim-mge-dse-nod-noalpha   control: + MGE + DSE without d, alpha none (differs from the
+#                                 next row only in d)
+#   det-sim-mge-dse               + MGE + DSE with d (the full plug-in)
+#   det-sim-mge-dse-learned       + MGE + DSE, d learned from the task loss
+# then the single-stage detector (point-ssd) alone and with the full plug-in: det-sim-ssd,
+# det-sim-ssd-mge-dse (its other rows, det-sim-ssd-mge, ...-nod, ...-nod-noalpha, ...-learned,
+# are presets too: name them in PRESETS).
 #
 # Every run writes OUT/<preset>-s<seed>/{config.yaml,log.csv,last.pt,best.pt,metrics.json,wall.txt}
 # (always with the seed suffix; wall.txt: the run's seconds, summed over the legs of a run that was
@@ -54,8 +57,8 @@ OUT=${1:-runs/table7}
 CACHE=${2:-}
 CACHE=${CACHE:-$OUT/cache}
 SEEDS=${3:-0 1 2}
-ROWS="det-sim-ssd det-sim-ssd-mge det-sim-ssd-mge-dse-nod det-sim-ssd-mge-dse-nod-noalpha det-sim-ssd-mge-dse"
-ROWS="$ROWS det-sim-ssd-mge-dse-learned det-sim det-sim-mge-dse"
+ROWS="det-sim det-sim-mge det-sim-mge-dse-nod det-sim-mge-dse-nod-noalpha det-sim-mge-dse det-sim-mge-dse-learned"
+ROWS="$ROWS det-sim-ssd det-sim-ssd-mge-dse"
 PRESETS=${4:-$ROWS}
 shift $(( $# < 4 ? $# : 4 ))
 EXTRA=("$@")

@@ -7,7 +7,7 @@ OUT (default runs/table7) holds one folder per run, ``OUT/<preset>-s<seed>`` (a 
 its ``metrics.json`` exists; unfinished ones are listed at the end (epochs done, claims held).
 
 Tables, for every preset of ``--presets`` (default: the rows of table7_ablation.sh) and every other
-preset found in OUT, single-stage rows (point-ssd) first, then PointRCNN rows:
+preset found in OUT, PointRCNN rows first, then single-stage rows (point-ssd):
 
 1. test-split 3D AP_R40 (percent): mean ± sample std over the finished seeds of Car easy /
    moderate / hard, Pedestrian and Cyclist moderate and the mean over the three classes;
@@ -43,12 +43,12 @@ from pathlib import Path
 from typing import Any
 
 #: The rows of scripts/table7_ablation.sh, in its order.
-DEFAULT_PRESETS = ("det-sim-ssd", "det-sim-ssd-mge", "det-sim-ssd-mge-dse-nod", "det-sim-ssd-mge-dse-nod-noalpha",
-                   "det-sim-ssd-mge-dse", "det-sim-ssd-mge-dse-learned", "det-sim", "det-sim-mge-dse")
+DEFAULT_PRESETS = ("det-sim", "det-sim-mge", "det-sim-mge-dse-nod", "det-sim-mge-dse-nod-noalpha", "det-sim-mge-dse",
+                   "det-sim-mge-dse-learned", "det-sim-ssd", "det-sim-ssd-mge-dse")
 #: Every known row, in table order.
-ORDER = ("det-sim-ssd", "det-sim-ssd-mge", "det-sim-ssd-mge-dse-nod", "det-sim-ssd-mge-dse-nod-noalpha",
-         "det-sim-ssd-mge-dse", "det-sim-ssd-mge-dse-learned", "det-sim", "det-sim-mge", "det-sim-mge-dse-nod",
-         "det-sim-mge-dse-nod-noalpha", "det-sim-mge-dse", "det-sim-mge-dse-learned")
+ORDER = ("det-sim", "det-sim-mge", "det-sim-mge-dse-nod", "det-sim-mge-dse-nod-noalpha", "det-sim-mge-dse",
+         "det-sim-mge-dse-learned", "det-sim-ssd", "det-sim-ssd-mge", "det-sim-ssd-mge-dse-nod",
+         "det-sim-ssd-mge-dse-nod-noalpha", "det-sim-ssd-mge-dse", "det-sim-ssd-mge-dse-learned")
 _PLUGIN_ROWS = {"": "alone", "-mge": "+ MGE", "-mge-dse-nod": "+ MGE + DSE w/o d",
                 "-mge-dse-nod-noalpha": "+ MGE + DSE w/o d, alpha none (control)",
                 "-mge-dse": "+ MGE + DSE w/ d", "-mge-dse-learned": "+ MGE + DSE, d learned"}

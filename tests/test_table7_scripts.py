@@ -188,7 +188,7 @@ def test_report_markdown(report, runs, capsys, tmp_path):
     assert "| `det-sim-ssd-mge` | `det-sim-ssd` | 0,2 | +3.50 [-2.85, +9.85] |" in text
     assert "| `det-sim-ssd-mge-dse-nod-noalpha` | `det-sim-ssd` | 1 | +8.00 (1 seed) |" in text
     assert "| `det-sim-mge-dse` | `det-sim` | 0,1 | +2.00 [-10.71, +14.71] |" in text
-    assert "not finished" in lines["`det-sim-ssd-mge-dse-nod`"]  # a row of the default list, no run yet
+    assert "not finished" in lines["`det-sim-mge-dse-nod`"]  # a row of the default list, no run yet
     assert "+3.00 [-1.97, +7.97]" in text  # the 0-20 m band: 3 ± 4.303 * 2 / sqrt(3)
     assert "Not finished" in text and "`det-sim-ssd-mge-dse-learned-s0`: not finished, 2 / 2 epochs" in text
     saved = json.loads((tmp_path / "t7.json").read_text())
@@ -464,3 +464,51 @@ def test_det_recall_reads_the_single_stage_candidates(oracle_frames, shift):
     for s in found.values():
         assert s["detection_recall"] == 1.0 and s["proposal_recall"] == (1.0 if shift == 0 else 0.0)
         assert s["proposals_per_frame"] > 0
+
+
+@pytest.mark.parametrize("shift", [0.0, 2.0])
+def test_det_recall_proposal_ap_scores_the_stage1_proposals(oracle_frames, shift):
+    """A two-stage stub whose stage-1 proposals are each frame's true boxes moved by ``shift``
+    metres, each twice (the copy one score lower, for the NMS to drop), and whose detections are
+    empty: ``proposal_ap`` gives what ``evaluate`` gives a detector returning the truth (above 0),
+    and 0 when the proposals are moved 2 m (every IoU below 0.5)."""
+    from torch.utils.data import DataLoader
+
+    from pointenet.tasks import detection as T
+
+    rec = _script("det_recall")
+    ds, truth = oracle_frames
+
+    class TwoStage(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.classes, self.rpn_cfg = DETECTED, {"gt_margin": 0.2}
+            self.rcnn_cfg, self.frames = {"nms_thresh": 0.1, "max_detections": 100}, iter(truth)
+
+        def _stage1(self, pts):
+            return None, None, torch.zeros(len(pts), pts.shape[1], 3), torch.zeros(len(pts), pts.shape[1], 8)
+
+        def proposals(self, xyz, cls, reg):                  # called once per frame, in order
+            boxes, lab = next(self.frames)
+            moved = boxes + torch.tensor([shift, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+            score = torch.linspace(0.9, 0.5, len(lab))
+            return torch.cat([moved, moved]), torch.cat([score, score - 0.1]), torch.cat([lab, lab])
+
+        def dse_scores(self, plug):
+            return None
+
+    class Truth(torch.nn.Module):
+        classes, rpn_cfg = DETECTED, {"gt_margin": 0.2}
+
+        def forward(self, pts):
+            return [{"boxes": b, "labels": lab, "scores": torch.linspace(0.9, 0.5, len(lab)),
+                     "seg_scores": torch.zeros(pts.shape[1])} for b, lab in truth[:len(pts)]]
+
+    res = rec.proposal_ap(TwoStage(), ds, frames=2)
+    direct = T.evaluate(Truth(), DataLoader(ds, batch_size=2, collate_fn=T.collate), ds)
+    if shift == 0:
+        assert direct["car_3d_moderate"] > 0
+        for key in ("car_3d_moderate", "car_bev_moderate", "mean_3d_moderate"):
+            assert res[key] == pytest.approx(direct[key])
+    else:
+        assert res["car_3d_moderate"] == 0.0 and res["mean_3d_moderate"] == 0.0
