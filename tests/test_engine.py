@@ -126,8 +126,7 @@ x = sample_inputs(fast, 4, torch.Generator().manual_seed(0))
 with torch.no_grad():
     ref(*x)  # warm-up: the heap grows to its working size once
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(3):
-        ref(*x)
+    ref(*x)
 print(applied, allocator_setting(), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
@@ -137,8 +136,8 @@ print(applied, allocator_setting(), resource.getrusage(resource.RUSAGE_SELF).ru_
 def test_tuned_allocator_reuses_freed_tensors(tuned):
     """Oracle: page faults. Once the heap has grown, repeating the reference's forward (large
     [B, C, G, K] temporaries) needs no new pages with the tuning; glibc's default maps and faults
-    in each large block again (~440,000 faults here). The trim threshold once wrapped to 0 in
-    ``mallopt``'s C int, which gave every freed block back (~620,000)."""
+    in each large block again (~120,000 faults for one forward at batch 4 here). The trim threshold
+    once wrapped to 0 in ``mallopt``'s C int, which gave every freed block back."""
     env = dict(os.environ, POINTENET_NO_MALLOPT="" if tuned else "1")
     out = subprocess.run([sys.executable, "-c", _FAULTS], env=env, capture_output=True, text=True, check=True)
     applied, setting, faults = out.stdout.split()

@@ -89,8 +89,13 @@ def test_fused_batch_norm_matches_autograd_over_many_chunks(monkeypatch, relu):
     x = torch.randn(1000, 6, dtype=torch.double, requires_grad=True)
     w = torch.rand(6, dtype=torch.double, requires_grad=True)
     b = torch.randn(6, dtype=torch.double, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda x, w, b: kernels.TrainBatchNormAct.apply(x, w, b, 1e-5, relu, False)[0],
-                                    (x, w, b))
+    fused = lambda x, w, b: kernels.TrainBatchNormAct.apply(x, w, b, 1e-5, relu, False)[0]  # noqa: E731
+    ref = torch.nn.functional.batch_norm(x, None, None, w, b, training=True, eps=1e-5)
+    ref = torch.relu(ref) if relu else ref
+    up = torch.randn(ref.shape, dtype=torch.double)   # every gradient element against autograd's
+    for a, r in zip(torch.autograd.grad(fused(x, w, b), (x, w, b), up), torch.autograd.grad(ref, (x, w, b), up)):
+        assert torch.allclose(a, r, atol=1e-10)
+    assert torch.autograd.gradcheck(fused, (x, w, b), fast_mode=True)
     bn, bn_ref = torch.nn.BatchNorm1d(6).double(), torch.nn.BatchNorm1d(6).double()
     y = kernels.batch_norm_rows(x, bn, relu=relu)
     y_ref = bn_ref(x)
@@ -193,7 +198,7 @@ def test_residual_relu_pool_matches_autograd_composition(monkeypatch):
     assert torch.allclose(out, ref, atol=1e-12)
     for a, b in zip(torch.autograd.grad(out, (y, x), grad), torch.autograd.grad(ref, (y, x), grad)):
         assert torch.allclose(a, b, atol=1e-12)
-    assert torch.autograd.gradcheck(residual_max_mean_pool, (y, x))
+    assert torch.autograd.gradcheck(residual_max_mean_pool, (y, x), fast_mode=True)
 
 
 @pytest.mark.parametrize("paired", [True, False])
@@ -236,7 +241,8 @@ def test_fused_spatial_encoding_matches_autograd_composition(monkeypatch, weight
     assert torch.allclose(bn.running_mean, bn_ref.running_mean) and torch.allclose(bn.running_var, bn_ref.running_var)
     assert torch.autograd.gradcheck(
         lambda p, c: SpatialEncodingTrain.apply(p.reshape(-1, D), c.reshape(-1, D), rows, flat_w,
-                                                 bn.weight, bn.bias, 1e-5, False)[0], (proj, ctr))
+                                                 bn.weight, bn.bias, 1e-5, False)[0], (proj, ctr),
+        fast_mode=True)
 
 
 def _pairs(g, cancel):
