@@ -14,9 +14,10 @@ the first ``--frames`` of them.
 
 ``--proposal-ap`` scores PointRCNN's stage-1 proposals as if they were the final detections
 (3D AP_R40 of the devkit evaluation, ``pointenet detect eval``'s keys): each class's proposals
-after a rotated BEV NMS at the detector's ``rcnn.nms_thresh``, scored by their stage-1 score, at
-most ``rcnn.max_detections`` per class; what a one-stage point-based detector on the same features
-and training budget would report, against which stage 2's gain is measured.
+after a rotated BEV NMS at the detector's ``rcnn.nms_thresh``, scored by their stage-1 score, the
+best ``rcnn.max_detections`` of the frame kept (the single stage's ``nms_per_class``); what a
+one-stage point-based detector on the same features and training budget would report, against
+which stage 2's gain is measured.
 """
 
 from __future__ import annotations
