@@ -3,7 +3,8 @@
 # backbone: every preset x every seed with `pointenet detect train`, one thread per run.
 #
 #   usage: scripts/table7_ablation.sh [OUT] [CACHE] [SEEDS] [PRESETS] [EXTRA override ...]
-#     OUT      runs folder                          (default runs/table7)
+#     OUT      runs folder                          (default results/table7: the committed table;
+#              its finished runs are skipped, so the default continues it)
 #     CACHE    simulated frames, generated once     (default OUT/cache; "" = default)
 #     SEEDS    train.seed values, space separated   (default "0 1 2")
 #     PRESETS  space separated preset names         (default: the rows below; "" = default)
@@ -36,8 +37,8 @@
 # the run is done or the copy is interrupted (Ctrl-C, kill). Each copy trains one run at a time on
 # one thread (OMP_NUM_THREADS=1), so two copies use two cores:
 #
-#   nohup scripts/table7_ablation.sh runs/table7 "" "0 1 2" > table7-a.log 2>&1 &
-#   nohup scripts/table7_ablation.sh runs/table7 "" "0 1 2" > table7-b.log 2>&1 &
+#   nohup scripts/table7_ablation.sh results/table7 "" "0 1 2" > table7-a.log 2>&1 &
+#   nohup scripts/table7_ablation.sh results/table7 "" "0 1 2" > table7-b.log 2>&1 &
 #
 # Give every copy the same SEEDS, PRESETS and EXTRA. The simulated frames are generated in the first
 # epochs and stored in CACHE (written atomically): copies started together may both simulate a
@@ -53,7 +54,7 @@
 # The exit status is 1 when a run failed in this copy, else 0. scripts/table7_report.py OUT
 # prints the tables (mean ± std over seeds, paired differences, seconds per training frame).
 set -euo pipefail
-OUT=${1:-runs/table7}
+OUT=${1:-results/table7}
 CACHE=${2:-}
 CACHE=${CACHE:-$OUT/cache}
 SEEDS=${3:-0 1 2}

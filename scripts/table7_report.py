@@ -2,9 +2,10 @@
 
     python scripts/table7_report.py [OUT] [--presets P ...] [--analysis] [--json FILE]
 
-OUT (default runs/table7) holds one folder per run, ``OUT/<preset>-s<seed>`` (a folder
-``OUT/<preset>`` without the suffix, from the older layout, counts as seed 0). A run counts when
-its ``metrics.json`` exists; unfinished ones are listed at the end (epochs done, claims held).
+OUT (default results/table7, the committed runs) holds one folder per run,
+``OUT/<preset>-s<seed>`` (a folder ``OUT/<preset>`` without the suffix, from the older layout,
+counts as seed 0). A run counts when its ``metrics.json`` exists; unfinished ones are listed at the
+end (epochs done, claims held).
 
 Tables, for every preset of ``--presets`` (default: the rows of table7_ablation.sh) and every other
 preset found in OUT, PointRCNN rows first, then single-stage rows (point-ssd):
@@ -482,7 +483,8 @@ def _jsonable(summ: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("out", nargs="?", default="runs/table7", help="the runs folder (default runs/table7)")
+    ap.add_argument("out", nargs="?", default="results/table7",
+                    help="the runs folder (default results/table7)")
     ap.add_argument("--presets", nargs="+", default=list(DEFAULT_PRESETS),
                     help="rows to show even when not finished (others found in OUT are shown too)")
     ap.add_argument("--analysis", action="store_true",
