@@ -512,3 +512,35 @@ def test_det_recall_proposal_ap_scores_the_stage1_proposals(oracle_frames, shift
             assert res[key] == pytest.approx(direct[key])
     else:
         assert res["car_3d_moderate"] == 0.0 and res["mean_3d_moderate"] == 0.0
+
+
+
+@pytest.mark.parametrize("command", [["train"], ["detect", "train"]])
+def test_run_from_checkpoint_rebuilds_the_run_files_the_trainer_wrote(capsys, tmp_path, command):
+    """A run folder rebuilt from a checkpoint (as from a shipped model, the ``best.pt`` of its run)
+    holds the trainer's own ``config.yaml``, ``log.csv`` and ``metrics.json``: the test split is
+    evaluated anew and must give the same figures (the classifier's test OA is not 0 or 1 here, so
+    that a different evaluation would show)."""
+    from conftest import TINY, run
+
+    tiny_det = ["data.num_points=1024", "data.train_size=2", "data.val_size=1", "data.test_size=2",
+                "data.cache=null", "train.epochs=1", "train.batch_size=2"]
+    extra = TINY + ["train.epochs=1"] if command == ["train"] else tiny_det  # best.pt: the last epoch
+    code, _, err = run(capsys, *command, "--out", str(tmp_path / "run"), "--no-progress", *extra)
+    assert code == 0, err
+    rebuild = _script("run_from_checkpoint")
+    got = rebuild.rebuild(tmp_path / "run" / "best.pt", tmp_path / "again", wall=42)
+    want = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert got == want and any(k.startswith("test_") for k in want)
+    if command == ["train"]:
+        assert 0.0 < want["test_oa"] < 1.0, want
+    for name in ("config.yaml", "log.csv", "metrics.json"):
+        assert (tmp_path / "again" / name).read_text() == (tmp_path / "run" / name).read_text(), name
+    assert (tmp_path / "again" / "wall.txt").read_text() == "42\n"
+    with pytest.raises(SystemExit, match="already holds a run"):
+        rebuild.rebuild(tmp_path / "run" / "best.pt", tmp_path / "again")
+    early = torch.load(tmp_path / "run" / "best.pt", weights_only=False)
+    early["config"]["train"]["epochs"] = 2                                  # the run went on
+    torch.save(early, tmp_path / "early.pt")
+    with pytest.raises(SystemExit, match="last epoch"):
+        rebuild.rebuild(tmp_path / "early.pt", tmp_path / "third")

@@ -118,6 +118,36 @@ def _loader(ds, batch_size: int, shuffle: bool, generator=None, collate=None) ->
                       collate_fn=collate)
 
 
+def run_metrics(cfg: dict[str, Any], best: torch.nn.Module, best_row: dict[str, Any], epochs: int,
+                eval_options: dict[str, Any]) -> dict[str, Any]:
+    """What a run's ``metrics.json`` holds: the task, the best epoch and its validation figures
+    (``best_row``, a ``log.csv`` row with ``epoch``), the epochs trained, the trainable parameters
+    of ``best`` (the model of ``best.pt``) and, when the data set has a test split, its figures
+    (``test_<metric>`` for every metric the task logs), evaluated with ``eval_options``."""
+    task_name, task = task_for(cfg["model"]["name"])
+    metrics = {"task": task_name, "best_epoch": best_row["epoch"], "epochs": epochs,
+               **{k: v for k, v in best_row.items() if k != "epoch"},
+               "params": sum(p.numel() for p in best.parameters() if p.requires_grad)}
+    try:
+        test = build_split(cfg, "test")
+    except ValueError:
+        test = None
+    if test is not None:
+        loader = _loader(test, _section(cfg["train"]).batch_size, False,
+                         collate=getattr(task, "collate", None))
+        res = task.evaluate(best, loader, test, **eval_options)
+        metrics.update({f"test_{m}": res[m] for m in task.LOG_METRICS})
+    return metrics
+
+
+def write_log(path: str | Path, fields: list[str], history: list[dict[str, Any]]) -> None:
+    """``log.csv``: a header of ``fields``, then one row per epoch of ``history``."""
+    with Path(path).open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(fields)
+        writer.writerows([row[k] for k in fields] for row in history)
+
+
 class Trainer:
     """Trains a model as the config says (the task follows from the model: classification, part
     segmentation or detection) and writes ``out/{config.yaml, last.pt, best.pt, log.csv, metrics.json}``.
@@ -221,6 +251,8 @@ class Trainer:
             self.history.append(self._epoch(_loader(self.train_set, bs, True, self.generator, self.collate), val_loader))
             if main:
                 save_checkpoint(self.out / "last.pt", self.state())
+                if self.best["epoch"] == self.epoch and self.history[-1][self.key] is not None:
+                    save_checkpoint(self.out / "best.pt", self.state())
                 with log.open("a", newline="") as fh:
                     csv.writer(fh).writerow([self.history[-1][k] for k in self.log_fields])
             barrier(self.dist)
@@ -229,10 +261,7 @@ class Trainer:
         return broadcast_from_main(self.finish() if main else None, self.dist)
 
     def _write_log(self, log: Path) -> None:
-        with log.open("w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(self.log_fields)
-            writer.writerows([row[k] for k in self.log_fields] for row in self.history)
+        write_log(log, self.log_fields, self.history)
 
     @torch.no_grad()
     def _encode_all(self, loader, desc: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -306,10 +335,8 @@ class Trainer:
         vals = broadcast_from_main(vals, self.dist)
         if vals[self.key] is None:  # best.pt is written once, from last.pt, when training ends
             self.best = dict(vals, epoch=self.epoch)
-        elif vals[self.key] > self.best[self.key]:
+        elif vals[self.key] > self.best[self.key]:  # best.pt is written by fit, with this epoch's row
             self.best = dict(vals, epoch=self.epoch)
-            if self.dist.is_main:
-                save_checkpoint(self.out / "best.pt", self.state())
         row = {"epoch": self.epoch, "lr": lr, "train_loss": total / max(seen, 1),
                "train_acc": correct / max(seen, 1), **vals, "seconds": round(time.time() - start, 2)}
         if self.progress:
@@ -330,18 +357,7 @@ class Trainer:
         if not len(self.val_set):
             shutil.copyfile(self.out / "last.pt", self.out / "best.pt")
         best = model_from_checkpoint(load_checkpoint(self.out / "best.pt"), self.out / "best.pt").to(self.device)
-        metrics = {"task": self.task_name, "best_epoch": self.best["epoch"], "epochs": self.epoch,
-                   **{k: v for k, v in self.best.items() if k != "epoch"},
-                   "params": sum(p.numel() for p in best.parameters() if p.requires_grad)}
-        try:
-            test = build_split(self.cfg, "test")
-        except ValueError:
-            test = None
-        if test is not None:
-            loader = _loader(test, self.train.batch_size, False, collate=self.collate)
-            res = self.task.evaluate(best, loader, test,
-                                     **self._eval_options(final=True))
-            metrics.update({f"test_{m}": res[m] for m in self.task.LOG_METRICS})
+        metrics = run_metrics(self.cfg, best, self.best, self.epoch, self._eval_options(final=True))
         (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
         try:  # optional figure
             from .plots import training_curves
