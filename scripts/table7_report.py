@@ -25,7 +25,9 @@ preset found in OUT, PointRCNN rows first, then single-stage rows (point-ssd):
    (``s`` the sample std of the differences; no interval for one seed);
 3. Car 3D AP_R40 moderate by distance of the box centre (0-20, 20-40, 40+ m; ``metrics.json``
    ``test_car_3d_mod_*``, ground truth outside a band ignored), mean ± std and paired difference;
-4. the per-seed values (which seeds each row used).
+4. the per-seed values (which seeds each row used), and the source of each: the run's own files,
+   or figures transcribed from where they were recorded when the run's folder was not kept
+   (``metrics.json`` with a key ``recorded`` that says where; such a run has no ``log.csv``).
 
 With ``--analysis``, also the foreground segmentation AP (threshold-free) of stage 1 and of the
 plug-in's DSE by distance, from a re-evaluation of each ``best.pt`` on the test split (minutes per
@@ -361,17 +363,24 @@ def report(root: Path, presets=DEFAULT_PRESETS, analysis_tables: bool = False) -
         cells += ["–" if p == s["base"] else fmt_paired(s[k]["paired"]) for k, _ in BANDS]
         say(f"| {s['label']} | `{p}` | {_seeds(s)} | " + " | ".join(cells) + " |")
 
-    say("\nPer seed (Car / Ped. / Cyc. 3D AP_R40 moderate, best epoch / epochs, s / training frame, wall s):\n")
-    say("| preset | seed | Car mod. | Ped. mod. | Cyc. mod. | best / epochs | s / frame | wall (s) |")
-    say("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    say("\nPer seed (Car / Ped. / Cyc. 3D AP_R40 moderate, best epoch / epochs, s / training frame, wall s; "
+        "source: the run's own files, or figures transcribed where its folder was not kept):\n")
+    say("| preset | seed | Car mod. | Ped. mod. | Cyc. mod. | best / epochs | s / frame | wall (s) | source |")
+    say("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    recorded = []
     for p, s in summ.items():
         for sd in s["seeds"]:
             r = done[p][sd]
             m = r["metrics"]
             ap = " | ".join(_num(m.get(f"test_{k}"), "{:.2f}") for k in ("car_3d_moderate", "ped_3d_moderate",
                                                                            "cyc_3d_moderate"))
+            source = "run" if "recorded" not in m else f"transcribed ({len(recorded) + 1})"
+            if "recorded" in m:
+                recorded.append(f"`{p}-s{sd}`: {m['recorded']}")
             say(f"| `{p}` | {sd} | {ap} | {m.get('best_epoch', '?')} / {m.get('epochs', '?')} | "
-                f"{_num(r['s_per_frame'], '{:.3f}')} | {_num(r['wall'], '{:.0f}')} |")
+                f"{_num(r['s_per_frame'], '{:.3f}')} | {_num(r['wall'], '{:.0f}')} | {source} |")
+    for i, text in enumerate(recorded, 1):
+        say(f"\n({i}) {text}")
 
     if analysis_tables:
         say("\nForeground segmentation AP (threshold-free; test split re-evaluated, mean over seeds) by "

@@ -195,6 +195,23 @@ def test_report_markdown(report, runs, capsys, tmp_path):
     assert saved["det-sim-ssd-mge"]["car_3d_moderate"]["paired"]["seeds"] == [0, 2]
 
 
+
+def test_report_marks_transcribed_runs_and_pairs_them(report, tmp_path, capsys):
+    """A run whose figures were transcribed (``metrics.json`` key ``recorded``, no ``log.csv``) counts
+    in the tables like any other and is marked, with its source, in the per-seed table."""
+    _write_run(tmp_path, "det-sim", 0, 10.0)
+    plug = _write_run(tmp_path, "det-sim-mge-dse", 0, 13.0)
+    (plug / "log.csv").unlink()
+    metrics = json.loads((plug / "metrics.json").read_text())
+    (plug / "metrics.json").write_text(json.dumps({**metrics, "recorded": "from a table, commit abc"}))
+    assert report.main([str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert "| `det-sim-mge-dse` | `det-sim` | 0 | +3.00 (1 seed) |" in text
+    assert "| `det-sim` | 0 | 10.00 | 5.00 | 2.50 | 3 / 3 | 0.600 | 100 | run |" in text
+    assert "| `det-sim-mge-dse` | 0 | 13.00 | 6.50 | 3.25 | 3 / 3 | ? | 100 | transcribed (1) |" in text
+    assert "(1) `det-sim-mge-dse-s0`: from a table, commit abc" in text
+
+
 def test_report_of_an_empty_folder(report, tmp_path, capsys):
     assert report.main([str(tmp_path)]) == 0
     text = capsys.readouterr().out
