@@ -97,7 +97,7 @@ data:
   test_size: 300
   frame_seed: 0
   sampling: range_weighted
-  cache: /root/.cache/pointenet/simulated
+  cache: auto
 train:
   epochs: 5
   batch_size: 2
