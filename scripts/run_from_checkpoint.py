@@ -31,7 +31,8 @@ def rebuild(ckpt_path: str | Path, out: str | Path, wall: int | None = None,
 
     from pointenet.engine.checkpoint import load_checkpoint, model_from_checkpoint
     from pointenet.engine.sections import TrainSection
-    from pointenet.engine.trainer import existing_run, run_metrics, write_log
+    from pointenet.engine.trainer import (eval_options, existing_run, log_fields, run_metrics,
+                                          write_log)
     from pointenet.tasks import task_for
 
     out = Path(out)
@@ -52,11 +53,9 @@ def rebuild(ckpt_path: str | Path, out: str | Path, wall: int | None = None,
               "before its epoch's row was added): log.csv has the epochs before it", file=sys.stderr)
     run_cfg = cfg if cache is None else {**cfg, "data": {**cfg["data"], "cache": cache}}
     _, task = task_for(cfg["model"]["name"])
-    fields = (["epoch", "lr", "train_loss", "train_acc"] + [f"val_{m}" for m in task.LOG_METRICS]
-              + ["seconds"])
+    fields = log_fields(task)
     model = model_from_checkpoint(ckpt, ckpt_path)
-    t = TrainSection.from_dict(cfg["train"])
-    options = {"protocol": t.miou_protocol, "seed": t.seed, "voting": t.voting}
+    options = eval_options(TrainSection.from_dict(cfg["train"]), final=True)
     metrics = run_metrics(run_cfg, model, ckpt["best"], epoch, options)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))

@@ -140,6 +140,20 @@ def run_metrics(cfg: dict[str, Any], best: torch.nn.Module, best_row: dict[str, 
     return metrics
 
 
+def eval_options(t: TrainSection, final: bool = False) -> dict[str, Any]:
+    """The evaluation options of a run's validation passes (``final``: of its test-split score,
+    with the configured votes)."""
+    opts = {"protocol": t.miou_protocol, "seed": t.seed}
+    if final:
+        opts["voting"] = t.voting
+    return opts
+
+
+def log_fields(task) -> list[str]:
+    """The columns of a run's ``log.csv`` for ``task`` (a module of :mod:`pointenet.tasks`)."""
+    return ["epoch", "lr", "train_loss", "train_acc"] + [f"val_{m}" for m in task.LOG_METRICS] + ["seconds"]
+
+
 def write_log(path: str | Path, fields: list[str], history: list[dict[str, Any]]) -> None:
     """``log.csv``: a header of ``fields``, then one row per epoch of ``history``."""
     with Path(path).open("w", newline="") as fh:
@@ -191,8 +205,7 @@ class Trainer:
         self.amp = AMP_DTYPES[t.amp] if self.device.type == "cuda" else None
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp is torch.float16)
         self.key = f"val_{self.task.PRIMARY}"
-        self.log_fields = (["epoch", "lr", "train_loss", "train_acc"]
-                           + [f"val_{m}" for m in self.task.LOG_METRICS] + ["seconds"])
+        self.log_fields = log_fields(self.task)
         self.epoch, self.best, self.history = 0, {self.key: -1.0, "epoch": 0}, []
 
     def _parallel(self, sync_bn: bool) -> torch.nn.Module:
@@ -346,10 +359,7 @@ class Trainer:
         return row
 
     def _eval_options(self, final: bool = False) -> dict[str, Any]:
-        opts = {"protocol": self.train.miou_protocol, "seed": self.train.seed}
-        if final:
-            opts["voting"] = self.train.voting
-        return opts
+        return eval_options(self.train, final)
 
     def finish(self) -> dict[str, Any]:
         """Evaluate ``best.pt`` on the test split (when the data set has one) and write metrics.json;
