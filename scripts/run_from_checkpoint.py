@@ -10,10 +10,10 @@ weights, as ``pointenet train`` does at the end of a run) and, with ``--wall``, 
 (the run's seconds, which the checkpoint does not hold). Only the checkpoint of a run's last
 epoch holds the whole run: one of an earlier epoch is refused. (A ``best.pt`` written by an
 earlier version of the trainer lacks its own epoch's row: ``log.csv`` then ends one epoch early,
-which the script says on stderr; the validation figures of that epoch are in ``metrics.json``.) The test split is rebuilt from the
-configuration (simulated frames: from the frame cache, ``--cache`` or the configuration's, or
-simulated again: the same frames either way).
-Refuses an ``OUT`` that already holds a run. One CPU thread by default (``--threads``).
+which the script says on stderr; the validation figures of that epoch are in ``metrics.json``.)
+The test split is rebuilt from the configuration (simulated frames: from the frame cache,
+``--cache`` or the configuration's, or simulated again: the same frames either way). Refuses an
+``OUT`` that already holds a run. One CPU thread by default (``--threads``).
 """
 
 from __future__ import annotations
