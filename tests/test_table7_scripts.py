@@ -12,6 +12,7 @@ import importlib.util
 import json
 import math
 import os
+import statistics
 import subprocess
 from pathlib import Path
 
@@ -565,11 +566,6 @@ def test_run_from_checkpoint_rebuilds_the_run_files_the_trainer_wrote(capsys, tm
 
 # ------------------------------------------------- the docs' Table 7 against the kept runs
 
-_AP_KEYS = ("car_3d_easy", "car_3d_moderate", "car_3d_hard", "ped_3d_moderate", "cyc_3d_moderate",
-            "mean_3d_moderate")
-_BANDS = ("car_3d_mod_0_20", "car_3d_mod_20_40", "car_3d_mod_40_inf")
-
-
 def _docs_table7_rows() -> list[list[str]]:
     text = (ROOT / "docs" / "detection-results.md").read_text(encoding="utf-8")
     section = text.split("### Table 7 at the five-epoch budget", 1)[1].split("\n### ", 1)[0]
@@ -577,43 +573,39 @@ def _docs_table7_rows() -> list[list[str]]:
             for line in section.splitlines() if line.startswith("| ")]
 
 
-def _kept_runs() -> dict[tuple[str, int], dict]:
-    runs = {}
-    for d in (ROOT / "results" / "table7").iterdir():
-        if (d / "metrics.json").is_file():
-            preset, seed = d.name.rsplit("-s", 1)
-            runs[preset, int(seed)] = json.loads((d / "metrics.json").read_text())
-    return runs
+def _kept_runs(report) -> dict[tuple[str, int], dict]:
+    """``{(preset, seed): metrics.json}`` of the finished runs in results/table7, read by the
+    report's own ``collect``."""
+    done, _ = report.collect(ROOT / "results" / "table7")
+    return {(preset, seed): run["metrics"] for preset, runs in done.items() for seed, run in runs.items()}
 
 
-def test_docs_table7_per_seed_rows_are_the_kept_runs_figures():
+def test_docs_table7_per_seed_rows_are_the_kept_runs_figures(report):
     """docs/detection-results.md's per-seed Table 7 holds one row per run kept in results/table7,
     each with its metrics.json figures (APs to 2 decimals, distance bands to 1) and its source
     (transcribed where metrics.json says so): a run committed without its docs row, or a figure
     edited by hand, fails here."""
     rows = {(r[1].strip("`"), int(r[2])): r for r in _docs_table7_rows() if len(r) == 11 and r[2].isdigit()}
-    runs = _kept_runs()
+    runs = _kept_runs(report)
     assert rows.keys() == runs.keys()
     for key, r in rows.items():
         m = runs[key]
-        assert r[3:9] == [f"{m['test_' + k]:.2f}" for k in _AP_KEYS], key
-        assert r[9] == " / ".join(f"{m['test_' + k]:.1f}" for k in _BANDS), key
+        assert r[3:9] == [f"{m['test_' + k]:.2f}" for k, _ in report.AP_COLUMNS], key
+        assert r[9] == " / ".join(f"{m['test_' + k]:.1f}" for k, _ in report.BANDS), key
         assert r[10] == ("transcribed" if "recorded" in m else "run"), key
 
 
-def test_docs_table7_means_are_the_kept_runs_means():
+def test_docs_table7_means_are_the_kept_runs_means(report):
     """The docs' mean ± sample std rows (``| name (`preset`) | ...``), recomputed from the kept runs
     with the statistics module, for every preset whose three seeds are kept."""
-    import statistics
-
-    runs = _kept_runs()
+    runs = _kept_runs(report)
     done = {p for p, _ in runs if all((p, s) in runs for s in (0, 1, 2))}
     rows = {r[0].rsplit("(`", 1)[1].rstrip("`)"): r for r in _docs_table7_rows()
             if len(r) == 7 and r[0].endswith("`)")}
     assert done <= rows.keys()
     for preset in done:
         want = []
-        for k in _AP_KEYS:
+        for k, _ in report.AP_COLUMNS:
             v = [runs[preset, s]["test_" + k] for s in (0, 1, 2)]
             want.append(f"{statistics.mean(v):.2f} ± {statistics.stdev(v):.2f}")
         assert rows[preset][1:] == want, preset
