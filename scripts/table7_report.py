@@ -23,9 +23,12 @@ preset found in OUT, PointRCNN rows first, then single-stage rows (point-ssd):
    against ``det-sim-ssd``, PointRCNN rows against ``det-sim``): over the seeds both have
    finished, the mean difference and its 95 % Student-t interval ``mean ± t(0.975, n-1) s / √n``
    (``s`` the sample std of the differences; no interval for one seed);
-3. Car 3D AP_R40 moderate by distance of the box centre (0-20, 20-40, 40+ m; ``metrics.json``
+3. the paired per-seed difference between two plug-in rows of one detector that differ in one
+   part (:data:`CONTRASTS`: DSE on top of MGE with and without d, d alone against the control,
+   alpha, the learned d against the fitted one), where both rows have finished seeds;
+4. Car 3D AP_R40 moderate by distance of the box centre (0-20, 20-40, 40+ m; ``metrics.json``
    ``test_car_3d_mod_*``, ground truth outside a band ignored), mean ± std and paired difference;
-4. the per-seed values (which seeds each row used), and the source of each: the run's own files,
+5. the per-seed values (which seeds each row used), and the source of each: the run's own files,
    or figures transcribed from where they were recorded when the run's folder was not kept
    (``metrics.json`` with a key ``recorded`` that says where; such a run has no ``log.csv``).
 
@@ -55,6 +58,13 @@ ORDER = ("det-sim", "det-sim-mge", "det-sim-mge-dse-nod", "det-sim-mge-dse-nod-n
 _PLUGIN_ROWS = {"": "alone", "-mge": "+ MGE", "-mge-dse-nod": "+ MGE + DSE w/o d",
                 "-mge-dse-nod-noalpha": "+ MGE + DSE w/o d, alpha none (control)",
                 "-mge-dse": "+ MGE + DSE w/ d", "-mge-dse-learned": "+ MGE + DSE, d learned"}
+#: (row suffix, suffix of the row it is paired with, what the difference measures): the parts of
+#: the plug-in, each row against the row it adds one thing to (both detectors, where both ran).
+CONTRASTS = (("-mge-dse-nod", "-mge", "DSE w/o d on top of MGE"),
+             ("-mge-dse", "-mge", "DSE w/ d on top of MGE"),
+             ("-mge-dse", "-mge-dse-nod-noalpha", "d (both rows focal loss without alpha)"),
+             ("-mge-dse-nod", "-mge-dse-nod-noalpha", "alpha 0.25 (both rows without d)"),
+             ("-mge-dse-learned", "-mge-dse", "d learned instead of fitted"))
 #: Model name -> the preset of that detector alone (the pairing baseline).
 FAMILY_BASE = {"point-ssd": "det-sim-ssd", "pointrcnn": "det-sim"}
 _DETECTOR = {"det-sim-ssd": "PointSSD", "det-sim": "PointRCNN"}
@@ -289,7 +299,21 @@ def summarise(done: dict[str, dict[int, dict]], presets) -> dict[str, dict[str, 
         s["frames_per_epoch"] = sorted({r["frames_per_epoch"] for r in runs.values() if r["frames_per_epoch"]})
         s["best_epoch"] = {sd: r["metrics"].get("best_epoch") for sd, r in runs.items()}
         s["epochs"] = {sd: r["metrics"].get("epochs") for sd, r in runs.items()}
+    add_contrasts(out)
     return out
+
+
+def add_contrasts(summ: dict[str, dict[str, Any]]) -> None:
+    """Put under ``summ[row]["contrasts"]`` the paired differences of :data:`CONTRASTS` whose two
+    rows both have finished seeds: ``{"vs", "what", <AP key>: paired(...)}`` for every
+    :data:`PAIRED_COLUMNS` key."""
+    for base in FAMILY_BASE.values():
+        for row_tail, vs_tail, what in CONTRASTS:
+            row, vs = summ.get(base + row_tail), summ.get(base + vs_tail)
+            if not (row and vs and row["seeds"] and vs["seeds"]):
+                continue
+            diff = {k: paired(row[k]["values"], vs[k]["values"]) for k, _ in PAIRED_COLUMNS}
+            row.setdefault("contrasts", []).append({"vs": vs["preset"], "what": what, **diff})
 
 
 def _budget(r: dict) -> tuple:
@@ -350,6 +374,17 @@ def report(root: Path, presets=DEFAULT_PRESETS, analysis_tables: bool = False) -
         pr = [s[k]["paired"] for k, _ in PAIRED_COLUMNS]
         seeds = ",".join(map(str, pr[0]["seeds"])) if pr[0] else "none"
         say(f"| {s['label']} | `{p}` | `{s['base']}` | {seeds} | " + " | ".join(fmt_paired(x) for x in pr) + " |")
+
+    contrasted = [(p, c) for p, s in summ.items() for c in s.get("contrasts", [])]
+    if contrasted:
+        say("\nPaired per-seed difference between plug-in rows that differ in one part (row minus vs), "
+            "mean [95 % Student-t interval], AP points:\n")
+        say("| part | row | vs | seeds paired | " + " | ".join(t for _, t in PAIRED_COLUMNS) + " |")
+        say("| --- | --- | --- | --- | " + " | ".join("---:" for _ in PAIRED_COLUMNS) + " |")
+        for p, c in contrasted:
+            pr = [c[k] for k, _ in PAIRED_COLUMNS]
+            seeds = ",".join(map(str, pr[0]["seeds"])) if pr[0] else "none"
+            say(f"| {c['what']} | `{p}` | `{c['vs']}` | {seeds} | " + " | ".join(fmt_paired(x) for x in pr) + " |")
 
     say("\nCar 3D AP_R40 moderate by distance of the box centre (ground truth outside the band ignored), "
         "mean ± std, then the paired difference to the detector alone [95 % interval]:\n")

@@ -176,6 +176,26 @@ def test_report_on_a_runs_folder(report, runs):
     assert any("det-sim-ssd-mge-dse-nod-s0" in n and "pid 123" in n for n in notes)
 
 
+def test_contrasts_pair_the_rows_that_differ_in_one_part(report, runs, capsys):
+    summ = report.summarise(report.collect(runs)[0], report.DEFAULT_PRESETS)
+    full = {c["vs"]: c for c in summ["det-sim-ssd-mge-dse"]["contrasts"]}
+    # DSE on top of MGE: 11, 15, 16 against + MGE's 13 (seed 0) and 18 (seed 2) -> -2, -2
+    dse = full["det-sim-ssd-mge"]["car_3d_moderate"]
+    assert dse["seeds"] == [0, 2] and dse["diffs"] == [-2.0, -2.0] and dse["half"] == pytest.approx(0.0)
+    assert full["det-sim-ssd-mge"]["ped_3d_moderate"]["diffs"] == [-1.0, -1.0]  # Pedestrian = Car / 2
+    # d: against the control's one seed (1: 20) -> 15 - 20
+    d = full["det-sim-ssd-mge-dse-nod-noalpha"]
+    assert d["what"].startswith("d ") and d["car_3d_moderate"]["diffs"] == [-5.0]
+    assert d["car_3d_moderate"]["lo"] is None
+    # no contrast where one side has no run (w/o d, learned d) or across detectors
+    assert "contrasts" not in summ["det-sim-ssd-mge"] and "contrasts" not in summ["det-sim-mge-dse"]
+    assert report.main([str(runs)]) == 0
+    text = capsys.readouterr().out
+    assert ("| DSE w/ d on top of MGE | `det-sim-ssd-mge-dse` | `det-sim-ssd-mge` | 0,2 | -2.00 [-2.00, -2.00] |"
+            in text)
+    assert "| `det-sim-ssd-mge-dse` | `det-sim-ssd-mge-dse-nod-noalpha` | 1 | -5.00 (1 seed) |" in text
+
+
 def test_report_markdown(report, runs, capsys, tmp_path):
     assert report.main([str(runs), "--json", str(tmp_path / "t7.json")]) == 0
     text = capsys.readouterr().out
