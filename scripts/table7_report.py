@@ -330,6 +330,12 @@ def _num(x, fmt: str = "{:,}") -> str:
     return "?" if x is None else fmt.format(x)
 
 
+def _paired_line(label: str, row: str, vs: str, pairs: list) -> str:
+    """A table line of paired differences ``row - vs``: one ``paired`` result (or None) per column."""
+    seeds = ",".join(map(str, pairs[0]["seeds"])) if pairs[0] else "none"
+    return f"| {label} | `{row}` | `{vs}` | {seeds} | " + " | ".join(fmt_paired(x) for x in pairs) + " |"
+
+
 def report(root: Path, presets=DEFAULT_PRESETS, analysis_tables: bool = False) -> tuple[str, dict]:
     """The markdown report of the runs under ``root`` and the summary it was made from."""
     done, notes = collect(root)
@@ -371,9 +377,7 @@ def report(root: Path, presets=DEFAULT_PRESETS, analysis_tables: bool = False) -
     for p, s in summ.items():
         if p == s["base"] or not s["seeds"]:
             continue
-        pr = [s[k]["paired"] for k, _ in PAIRED_COLUMNS]
-        seeds = ",".join(map(str, pr[0]["seeds"])) if pr[0] else "none"
-        say(f"| {s['label']} | `{p}` | `{s['base']}` | {seeds} | " + " | ".join(fmt_paired(x) for x in pr) + " |")
+        say(_paired_line(s["label"], p, s["base"], [s[k]["paired"] for k, _ in PAIRED_COLUMNS]))
 
     contrasted = [(p, c) for p, s in summ.items() for c in s.get("contrasts", [])]
     if contrasted:
@@ -382,9 +386,7 @@ def report(root: Path, presets=DEFAULT_PRESETS, analysis_tables: bool = False) -
         say("| part | row | vs | seeds paired | " + " | ".join(t for _, t in PAIRED_COLUMNS) + " |")
         say("| --- | --- | --- | --- | " + " | ".join("---:" for _ in PAIRED_COLUMNS) + " |")
         for p, c in contrasted:
-            pr = [c[k] for k, _ in PAIRED_COLUMNS]
-            seeds = ",".join(map(str, pr[0]["seeds"])) if pr[0] else "none"
-            say(f"| {c['what']} | `{p}` | `{c['vs']}` | {seeds} | " + " | ".join(fmt_paired(x) for x in pr) + " |")
+            say(_paired_line(c["what"], p, c["vs"], [c[k] for k, _ in PAIRED_COLUMNS]))
 
     say("\nCar 3D AP_R40 moderate by distance of the box centre (ground truth outside the band ignored), "
         "mean ± std, then the paired difference to the detector alone [95 % interval]:\n")
