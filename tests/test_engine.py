@@ -253,7 +253,7 @@ def test_train_section_defaults_are_the_tasks_defaults():
     from pointenet.tasks.detection import augment_scene
 
     x = torch.rand(3, 64, 6, generator=torch.Generator().manual_seed(0))
-    names = ["scale_translate", "rotate_z", "shuffle"]
+    names = ["scale_translate", "rotate_z", "jitter", "shuffle"]
     bare = augment(x, {"augment": names}, torch.Generator().manual_seed(1))[0]
     typed = augment(x, TrainSection(augment=names).options(), torch.Generator().manual_seed(1))[0]
     assert torch.equal(bare, typed)

@@ -120,6 +120,24 @@ def test_geometric_perturbations_keep_the_first_points_and_change_them_as_named(
         perturb_points(pts, ["blur"], 20, g)
 
 
+def test_jitter_augmentation_is_clipped_gaussian_noise_on_xyz_only():
+    """``augment: [jitter]`` adds N(0, sigma) noise clipped at ``clip`` to xyz and leaves the other
+    columns alone; the configured sigma and clip are the ones used."""
+    from pointenet.data.transforms import augment
+
+    pts = torch.randn(8, 4000, 6, generator=torch.Generator().manual_seed(0))
+    cfg = {"augment": ["jitter"], "jitter_sigma": 0.02, "jitter_clip": 0.03}
+    (out,) = augment(pts, cfg, torch.Generator().manual_seed(1))
+    noise = out[..., :3] - pts[..., :3]
+    assert torch.equal(out[..., 3:], pts[..., 3:])
+    assert noise.abs().max() <= 0.03 + 1e-6 and (noise.abs() > 0.0299).float().mean() > 0.1
+    # a N(0, 0.02) clipped at 1.5 sigma: variance 0.02^2 (1 - 2 * 1.5 * phi(1.5) / (2 Phi(1.5) - 1))
+    # + 2 * 0.03^2 * (1 - Phi(1.5)), with phi(1.5) = 0.12952, Phi(1.5) = 0.93319
+    want = (0.02 ** 2 * (1 - 3 * 0.12952 / (2 * 0.93319 - 1))) * (2 * 0.93319 - 1) + 2 * 0.03 ** 2 * (1 - 0.93319)
+    assert abs(noise.var().item() - want) < 0.03 * want
+    assert abs(noise.mean().item()) < 1e-4
+
+
 def test_rotate_z_turns_normals_with_the_points():
     pts = torch.randn(2, 10, 6, generator=torch.Generator().manual_seed(0))
     out = rotate_z(pts, torch.Generator().manual_seed(1), 90)

@@ -66,6 +66,16 @@ def rotate_z(points: torch.Tensor, generator: torch.Generator | None = None,
     return out
 
 
+def jitter(points: torch.Tensor, generator: torch.Generator | None = None, sigma: float = 0.01,
+           clip: float = 0.05) -> torch.Tensor:
+    """Gaussian noise of standard deviation ``sigma``, clipped at ``clip``, added to the xyz of every
+    point (PointNet's jitter). ``[B, N, C]`` -> new ``[B, N, C]``."""
+    noise = (torch.randn(points.shape[:2] + (3,), generator=generator) * sigma).clamp(-clip, clip)
+    out = points.clone()
+    out[..., :3] += noise.to(out)
+    return out
+
+
 def shuffle_points(points: torch.Tensor, generator: torch.Generator | None = None,
                    *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Permute the point order of ``[B, N, ...]`` tensors with one random permutation per batch."""
@@ -76,8 +86,8 @@ def shuffle_points(points: torch.Tensor, generator: torch.Generator | None = Non
 
 def augment(points: torch.Tensor, train_cfg: dict, generator: torch.Generator | None = None,
             *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The training augmentations listed in ``train_cfg['augment']``, in order: ``scale_translate``
-    (xyz of ``points [B, N, C]``) and ``shuffle`` (the same point permutation applied to every
+    """The training augmentations listed in ``train_cfg['augment']``, in order: ``scale_translate``,
+    ``rotate_z`` and ``jitter`` (xyz of ``points [B, N, C]``) and ``shuffle`` (the same point permutation applied to every
     tensor in ``others``, e.g. per-point labels ``[B, N]``). Returns ``(points, *others)``."""
     for name in train_cfg.get("augment", []):
         if name == "scale_translate":
@@ -85,10 +95,13 @@ def augment(points: torch.Tensor, train_cfg: dict, generator: torch.Generator | 
                                      float(train_cfg.get("translate_range", 0.2)))
         elif name == "rotate_z":
             points = rotate_z(points, generator, float(train_cfg.get("rotate_degrees", 180.0)))
+        elif name == "jitter":
+            points = jitter(points, generator, float(train_cfg.get("jitter_sigma", 0.01)),
+                            float(train_cfg.get("jitter_clip", 0.05)))
         elif name == "shuffle":
             points, *others = shuffle_points(points, generator, *others)
         else:
-            raise ValueError(f"unknown augmentation {name!r}; choose from scale_translate, rotate_z, shuffle")
+            raise ValueError(f"unknown augmentation {name!r}; choose from scale_translate, rotate_z, jitter, shuffle")
     return (points, *others)
 
 
@@ -130,7 +143,5 @@ def perturb_points(points: torch.Tensor, kinds: tuple[str, ...] | list[str], n_p
     if "rotate" in kinds:
         out = rotate_z(out, generator, 15.0)
     if "jitter" in kinds:
-        noise = (torch.randn(out.shape[:2] + (3,), generator=generator) * 0.01).clamp(-0.03, 0.03)
-        out = out.clone()
-        out[..., :3] += noise.to(out)
+        out = jitter(out, generator, 0.01, 0.03)
     return out

@@ -113,11 +113,13 @@ class TrainSection(_Section):
     step_size: int = option(40, "step schedule: epochs between decays")
     gamma: float = option(0.5, "step schedule: factor of each decay")
     label_smoothing: float | None = option(None, "label smoothing eps (default 0.2 classification, 0 segmentation)")
-    augment: list = option([], "training augmentations in order: scale_translate, rotate_z, shuffle "
+    augment: list = option([], "training augmentations in order: scale_translate, rotate_z, jitter, shuffle "
                                "(shapes); flip, rotate, scale (scenes)")
     scale_range: list | None = option(None, "scale range of scale_translate ([2/3, 3/2]) or scene scale ([0.95, 1.05])")
     translate_range: float = option(0.2, "shift bound of scale_translate, per axis")
     rotate_degrees: float = option(180.0, "rotate_z: angle bound in degrees about the up axis")
+    jitter_sigma: float = option(0.01, "jitter: standard deviation of the Gaussian noise on xyz")
+    jitter_clip: float = option(0.05, "jitter: bound of the noise, per coordinate")
     rotate_range: float = option(math.pi / 4, "scene rotate: angle bound in radians about z")
     voting: int = option(0, "test-time voting rounds of the final test evaluation (classification)")
     miou_protocol: str = option("pointnet2", "part mIoU protocol: pointnet2 or release")
