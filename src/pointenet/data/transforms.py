@@ -86,9 +86,10 @@ def shuffle_points(points: torch.Tensor, generator: torch.Generator | None = Non
 
 def augment(points: torch.Tensor, train_cfg: dict, generator: torch.Generator | None = None,
             *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The training augmentations listed in ``train_cfg['augment']``, in order: ``scale_translate``,
-    ``rotate_z`` and ``jitter`` (xyz of ``points [B, N, C]``) and ``shuffle`` (the same point permutation applied to every
-    tensor in ``others``, e.g. per-point labels ``[B, N]``). Returns ``(points, *others)``."""
+    """The training augmentations listed in ``train_cfg['augment']``, in their order:
+    ``scale_translate``, ``rotate_z`` and ``jitter`` (xyz of ``points [B, N, C]``) and ``shuffle``
+    (the same point permutation applied to every tensor in ``others``, e.g. per-point labels
+    ``[B, N]``). Returns ``(points, *others)``."""
     for name in train_cfg.get("augment", []):
         if name == "scale_translate":
             points = scale_translate(points, generator, tuple(train_cfg.get("scale_range", (2 / 3, 3 / 2))),
