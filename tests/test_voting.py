@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from pointenet.data.transforms import perturb_points, rotate_z, scale_translate
+from pointenet.data.transforms import augment, perturb_points, rotate_z, scale_translate
 from pointenet.tasks.classification import (VOTE_SCALE, predict_logits, predict_probabilities,
                                             vote_views)
 
@@ -123,8 +123,6 @@ def test_geometric_perturbations_keep_the_first_points_and_change_them_as_named(
 def test_jitter_augmentation_is_clipped_gaussian_noise_on_xyz_only():
     """``augment: [jitter]`` adds N(0, sigma) noise clipped at ``clip`` to xyz and leaves the other
     columns alone; the configured sigma and clip are the ones used."""
-    from pointenet.data.transforms import augment
-
     pts = torch.randn(8, 4000, 6, generator=torch.Generator().manual_seed(0))
     cfg = {"augment": ["jitter"], "jitter_sigma": 0.02, "jitter_clip": 0.03}
     (out,) = augment(pts, cfg, torch.Generator().manual_seed(1))
