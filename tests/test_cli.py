@@ -267,7 +267,7 @@ def test_shipped_modelnet10_predicts_out_of_the_box(capsys, tmp_path):
 # evaluation path (reading, resampling, normalisation, the network) can move it; 0.03 is 12 of
 # the 399 shapes.
 #: The shipped model's OA on the first 20 training shapes of each class must stay above this
-#: (measured: 0.955; it does not memorise its training shapes: label smoothing 0.2, strong
+#: (measured: 0.960; it does not memorise its training shapes: label smoothing 0.2, strong
 #: scaling). A broken checkpoint, class order or preprocessing scores far below; chance is 0.1.
 SHIPPED_TRAIN_OA = 0.90
 
@@ -275,7 +275,7 @@ SHIPPED_TRAIN_OA = 0.90
 def test_shipped_modelnet10_is_the_card_s_final_model_and_scores_its_training_shapes(capsys, modelnet10,
                                                                                       tmp_path):
     """The shipped weights are the model card's final model (every training shape, no validation
-    split, the last of a fixed 25 epochs), and ``eval --model modelnet10`` on 20 shapes of each
+    split, the last of the fixed epoch count the card gives), and ``eval --model modelnet10`` on 20 shapes of each
     class of the training tree (read through a ``<class>/test`` tree of links) scores them as a
     model trained on them does."""
     _shipped_or_skip()
@@ -285,9 +285,10 @@ def test_shipped_modelnet10_is_the_card_s_final_model_and_scores_its_training_sh
 
     _, ckpt, _ = open_model(None, "modelnet10")
     cfg = ckpt["config"]
-    assert cfg["data"].get("val_fraction") == 0 and ckpt["best"]["epoch"] == cfg["train"]["epochs"] == 25
+    epochs = cfg["train"]["epochs"]
+    assert cfg["data"].get("val_fraction") == 0 and ckpt["best"]["epoch"] == epochs
     card = (Path(__file__).resolve().parents[1] / "docs" / "model-cards" / "modelnet10.md").read_text()
-    assert "all 3,991 training shapes" in card
+    assert "all 3,991 training shapes" in card and f"over a fixed {epochs} epochs" in card
     classes = sorted(d.name for d in modelnet10.iterdir() if d.is_dir())
     assert list(ckpt["classes"]) == classes
     for name in classes:
