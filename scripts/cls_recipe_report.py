@@ -1,0 +1,109 @@
+"""Tabulate the ModelNet10 recipe runs scored under the validation protocol (markdown on stdout).
+
+    python scripts/cls_recipe_report.py [OUT]      (default results/modelnet10)
+
+OUT holds one folder per run, ``OUT/<recipe>-s<seed>``, with ``protocol.json`` (the output of
+``scripts/validation_protocol.py --checkpoint RUN/last.pt --json``: the run's last epoch, clean,
+the five single shifts and ``shifted``) and, where the run's folder was kept, ``config.yaml`` and
+``log.csv``. A run whose folder was not kept has a ``protocol.json`` transcribed from where its
+figures were recorded (a key ``recorded`` says where; OA of every column, mAcc of ``shifted``
+only, ``training_seconds``). Seed ``S`` carves the validation shapes (``train.seed=S``), so runs
+of one seed are scored on the same 399 shapes and differences are paired by seed.
+
+Tables: (1) every run; (2) each recipe, mean ± sample std over its seeds; (3) the paired per-seed
+differences of :data:`CONTRASTS` with 95 % Student-t intervals (OA points x 100), and on the four
+noise-free single shifts (resample, density, scale, rotate) how many seed-and-shift pairs the first
+recipe is ahead on, behind on, level on.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from table5_report import interval, mean_std  # noqa: E402
+
+SINGLE = ("resample", "density", "scale", "rotate", "jitter")
+NOISE_FREE = SINGLE[:4]
+#: recipe -> what it is (the commands are in docs/results.md)
+RECIPES = {"a": "A: first 512 points, scale + translate, shuffle (25 epochs)",
+           "b": "B: random 512 of 1,024, + rotation about z within 10 degrees (25 epochs)",
+           "c": "C: random 512 of 1,024, no rotation (25 epochs)",
+           "d": "D: B + jitter (25 epochs)",
+           "b40": "B at 40 epochs", "b60": "B at 60 epochs"}
+#: (first, second): the differences first - second, paired by seed
+CONTRASTS = (("b40", "b"), ("b60", "b40"), ("b60", "b"), ("d", "b"))
+
+
+def load(out: Path) -> dict[str, dict[str, dict]]:
+    """recipe -> seed -> the run's figures: OA per column (``clean``, SINGLE, ``shifted``),
+    ``shifted_std``, ``macc`` (shifted mAcc), ``seconds`` (training), ``source``."""
+    found: dict[str, dict[str, dict]] = {}
+    for path in sorted(out.glob("*-s*/protocol.json")):
+        recipe, seed = path.parent.name.rsplit("-s", 1)
+        data = json.loads(path.read_text())
+        recorded = data.pop("recorded", None)
+        seconds = data.pop("training_seconds", None)
+        (row,) = data.values()
+        run = {c: row[c]["oa"] for c in ("clean", *SINGLE, "shifted")}
+        run.update(shifted_std=row["shifted_std"]["oa"], macc=row["shifted"]["macc"],
+                   source="transcribed" if recorded else "run files")
+        log = path.parent / "log.csv"
+        if log.exists():
+            with log.open() as fh:
+                seconds = sum(float(r["seconds"]) for r in csv.DictReader(fh))
+        run["seconds"] = seconds
+        found.setdefault(recipe, {})[seed] = run
+    return found
+
+
+def contrast(first: dict[str, dict], second: dict[str, dict]) -> dict | None:
+    """Paired differences over the seeds both recipes have: per column, and the count of
+    noise-free single-shift pairs ahead / behind / level."""
+    seeds = sorted(set(first) & set(second))
+    if not seeds:
+        return None
+    diffs = {c: [first[s][c] - second[s][c] for s in seeds] for c in ("clean", "shifted", "macc", "jitter")}
+    pairs = [first[s][c] - second[s][c] for s in seeds for c in NOISE_FREE]
+    counts = tuple(sum(f(d) for d in pairs) for f in (lambda d: d > 1e-9, lambda d: d < -1e-9,
+                                                         lambda d: abs(d) <= 1e-9))
+    return {"seeds": seeds, "diffs": diffs, "counts": counts}
+
+
+def main(out: Path) -> None:
+    runs = load(out)
+    order = [r for r in RECIPES if r in runs] + sorted(set(runs) - set(RECIPES))
+    print("| recipe | seed | clean | " + " | ".join(SINGLE) + " | shifted OA | shifted mAcc "
+          "| training s | source |")
+    print("| --- | --- |" + " ---: |" * (len(SINGLE) + 4) + " --- |")
+    for recipe in order:
+        for seed, r in sorted(runs[recipe].items()):
+            secs = f"{r['seconds']:,.0f}" if r["seconds"] is not None else ""
+            print(f"| {recipe} | {seed} | {r['clean']:.3f} | "
+                  + " | ".join(f"{r[c]:.3f}" for c in SINGLE)
+                  + f" | {r['shifted']:.3f} ± {r['shifted_std']:.3f} | {r['macc']:.3f} | {secs} | {r['source']} |")
+    print("\n| recipe | seeds | clean OA | shifted OA | shifted mAcc |")
+    print("| --- | --- | --- | --- | --- |")
+    for recipe in order:
+        got = runs[recipe]
+        seeds = sorted(got)
+        cells = [mean_std([got[s][c] for s in seeds]) for c in ("clean", "shifted", "macc")]
+        print(f"| {RECIPES.get(recipe, recipe)} | {', '.join(seeds)} | " + " | ".join(cells) + " |")
+    print("\n| contrast | seeds | clean | shifted OA | shifted mAcc | jitter | noise-free single shifts "
+          "ahead / behind / level |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for a, b in CONTRASTS:
+        c = contrast(runs.get(a, {}), runs.get(b, {}))
+        if c is None:
+            continue
+        cells = [interval(c["diffs"][k]) for k in ("clean", "shifted", "macc", "jitter")]
+        print(f"| {a} − {b} | {', '.join(c['seeds'])} | " + " | ".join(cells)
+              + " | {} / {} / {} |".format(*c["counts"]))
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1] if len(sys.argv) > 1 else "results/modelnet10"))
