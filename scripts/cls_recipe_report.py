@@ -13,7 +13,10 @@ of one seed are scored on the same 399 shapes and differences are paired by seed
 Tables: (1) every run; (2) each recipe, mean ± sample std over its seeds; (3) the paired per-seed
 differences of :data:`CONTRASTS` with 95 % Student-t intervals (OA points x 100), and on the four
 noise-free single shifts (resample, density, scale, rotate) how many seed-and-shift pairs the first
-recipe is ahead on, behind on, level on.
+recipe is ahead on, behind on, level on; (4) where a run folder holds ``votes-<kinds>.json``
+(``validation_protocol.py --checkpoint RUN/last.pt --shifted-only --voting 10 --vote-kinds KINDS
+--json``), its clean and shifted figures with those test-time votes beside the single pass, and
+each vote kind's paired difference to the single pass over the runs that have it.
 """
 
 from __future__ import annotations
@@ -57,6 +60,11 @@ def load(out: Path) -> dict[str, dict[str, dict]]:
             with log.open() as fh:
                 seconds = sum(float(r["seconds"]) for r in csv.DictReader(fh))
         run["seconds"] = seconds
+        run["votes"] = {}
+        for votes in sorted(path.parent.glob("votes-*.json")):
+            (v,) = json.loads(votes.read_text()).values()
+            run["votes"][votes.stem[len("votes-"):]] = {"clean": v["clean"]["oa"], "shifted": v["shifted"]["oa"],
+                                                      "macc": v["shifted"]["macc"]}
         found.setdefault(recipe, {})[seed] = run
     return found
 
@@ -103,6 +111,26 @@ def main(out: Path) -> None:
         cells = [interval(c["diffs"][k]) for k in ("clean", "shifted", "macc", "jitter")]
         print(f"| {a} − {b} | {', '.join(c['seeds'])} | " + " | ".join(cells)
               + " | {} / {} / {} |".format(*c["counts"]))
+    votes(runs, order)
+
+
+def votes(runs: dict[str, dict[str, dict]], order: list[str]) -> None:
+    """Table (4): test-time votes against the single pass, per run and paired over runs."""
+    voted = [(r, s, run) for r in order for s, run in sorted(runs[r].items()) if run["votes"]]
+    if not voted:
+        return
+    print("\n| recipe | seed | votes (10) | clean OA | shifted OA | shifted mAcc |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for recipe, seed, run in voted:
+        print(f"| {recipe} | {seed} | none | {run['clean']:.3f} | {run['shifted']:.3f} | {run['macc']:.3f} |")
+        for kinds, v in run["votes"].items():
+            print(f"| {recipe} | {seed} | `{kinds}` | {v['clean']:.3f} | {v['shifted']:.3f} | {v['macc']:.3f} |")
+    print("\n| votes (10) − single pass | runs | clean | shifted OA | shifted mAcc |")
+    print("| --- | --- | --- | --- | --- |")
+    for kinds in sorted({k for _, _, run in voted for k in run["votes"]}):
+        have = [run for _, _, run in voted if kinds in run["votes"]]
+        cells = [interval([run["votes"][kinds][c] - run[c] for run in have]) for c in ("clean", "shifted", "macc")]
+        print(f"| `{kinds}` | {len(have)} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -61,6 +61,23 @@ def test_contrast_against_hand_computed(tmp_path, report):
     assert report.contrast(runs["b40"], {}) is None
 
 
+def test_votes_against_hand_computed(tmp_path, report, capsys):
+    _run(tmp_path, "b-s0", 0.950, (0.95,) * 5, 0.920, 0.880)
+    _run(tmp_path, "b40-s0", 0.960, (0.95,) * 5, 0.930, 0.890)
+    for name, clean, shifted in (("b-s0", 0.956, 0.930), ("b40-s0", 0.950, 0.950)):
+        row = {"clean": {"oa": clean, "macc": 0.0}, "shifted": {"oa": shifted, "macc": 0.5},
+               "shifted_std": {"oa": 0.0, "macc": 0.0}}
+        (tmp_path / name / "votes-scale.json").write_text(json.dumps({"x": row}))
+    runs = report.load(tmp_path)
+    assert runs["b40"]["0"]["votes"] == {"scale": {"clean": 0.950, "shifted": 0.950, "macc": 0.5}}
+    report.votes(runs, ["b", "b40"])
+    out = capsys.readouterr().out
+    assert "| b40 | 0 | `scale` | 0.950 | 0.950 | 0.500 |" in out
+    # points: clean +0.6, -1.0 (mean -0.2, half-width 12.706 * 1.131 / sqrt 2 = 10.17); shifted +1.0,
+    # +2.0 (+1.5 ± 6.35); mAcc -38.0, -39.0 (-38.5 ± 6.35)
+    assert "| `scale` | 2 | -0.2 [-10.4, +10.0] | +1.5 [-4.9, +7.9] | -38.5 [-44.9, -32.1] |" in out
+
+
 def test_committed_tables_are_in_the_docs():
     out = subprocess.run([sys.executable, str(ROOT / "scripts" / "cls_recipe_report.py"),
                           str(ROOT / "results" / "modelnet10")], capture_output=True, text=True, check=True).stdout
