@@ -29,9 +29,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from table5_report import interval, mean_std  # noqa: E402
+from validation_protocol import SINGLE  # noqa: E402
 
-SINGLE = ("resample", "density", "scale", "rotate", "jitter")
-NOISE_FREE = SINGLE[:4]
+NOISE_FREE = tuple(c for c in SINGLE if c != "jitter")
 #: recipe -> what it is (the commands are in docs/results.md)
 RECIPES = {"a": "A: first 512 points, scale + translate, shuffle (25 epochs)",
            "b": "B: random 512 of 1,024, + rotation about z within 10 degrees (25 epochs)",
@@ -52,21 +52,22 @@ def load(out: Path) -> dict[str, dict[str, dict]]:
         recorded = data.pop("recorded", None)
         seconds = data.pop("training_seconds", None)
         (row,) = data.values()
-        run = {c: row[c]["oa"] for c in ("clean", *SINGLE, "shifted")}
-        run.update(shifted_std=row["shifted_std"]["oa"], macc=row["shifted"]["macc"],
-                   source="transcribed" if recorded else "run files")
+        run = {c: row[c]["oa"] for c in SINGLE} | _scores(row)
+        run.update(shifted_std=row["shifted_std"]["oa"], source="transcribed" if recorded else "run files")
         log = path.parent / "log.csv"
         if log.exists():
             with log.open() as fh:
                 seconds = sum(float(r["seconds"]) for r in csv.DictReader(fh))
         run["seconds"] = seconds
-        run["votes"] = {}
-        for votes in sorted(path.parent.glob("votes-*.json")):
-            (v,) = json.loads(votes.read_text()).values()
-            run["votes"][votes.stem[len("votes-"):]] = {"clean": v["clean"]["oa"], "shifted": v["shifted"]["oa"],
-                                                      "macc": v["shifted"]["macc"]}
+        run["votes"] = {f.stem[len("votes-"):]: _scores(*json.loads(f.read_text()).values())
+                        for f in sorted(path.parent.glob("votes-*.json"))}
         found.setdefault(recipe, {})[seed] = run
     return found
+
+
+def _scores(row: dict) -> dict:
+    """Clean OA, shifted OA and shifted mAcc of one classifier's validation_protocol.py row."""
+    return {"clean": row["clean"]["oa"], "shifted": row["shifted"]["oa"], "macc": row["shifted"]["macc"]}
 
 
 def contrast(first: dict[str, dict], second: dict[str, dict]) -> dict | None:
@@ -77,8 +78,8 @@ def contrast(first: dict[str, dict], second: dict[str, dict]) -> dict | None:
         return None
     diffs = {c: [first[s][c] - second[s][c] for s in seeds] for c in ("clean", "shifted", "macc", "jitter")}
     pairs = [first[s][c] - second[s][c] for s in seeds for c in NOISE_FREE]
-    counts = tuple(sum(f(d) for d in pairs) for f in (lambda d: d > 1e-9, lambda d: d < -1e-9,
-                                                         lambda d: abs(d) <= 1e-9))
+    ahead, behind = sum(d > 1e-9 for d in pairs), sum(d < -1e-9 for d in pairs)
+    counts = (ahead, behind, len(pairs) - ahead - behind)
     return {"seeds": seeds, "diffs": diffs, "counts": counts}
 
 

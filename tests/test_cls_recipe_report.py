@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the protocol's single-shift columns (scripts/validation_protocol.py SINGLE)
+SINGLE = ("resample", "density", "scale", "rotate", "jitter")
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +32,7 @@ def _run(root: Path, name: str, clean: float, singles: tuple, shifted: float, ma
     d = root / name
     d.mkdir(parents=True)
     row = {"clean": {"oa": clean, "macc": clean - 0.05},
-           **{c: {"oa": v, "macc": v - 0.05} for c, v in zip(("resample", "density", "scale", "rotate", "jitter"), singles)},
+           **{c: {"oa": v, "macc": v - 0.05} for c, v in zip(SINGLE, singles)},
            "shifted": {"oa": shifted, "macc": macc}, "shifted_std": {"oa": 0.004, "macc": 0.01}, "seconds": 9.0}
     (d / "protocol.json").write_text(json.dumps({f"{d}/last.pt": row}))
     if seconds:
